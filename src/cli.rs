@@ -1,0 +1,448 @@
+//! Command line: arguments -> a resolved run, the subcommands, JSON and exit codes
+//! (0 success, 1 ran but the result is not what was asked, 2 bad input or usage, 130 Ctrl-C).
+
+use crate::ipopt::OptValue;
+use crate::mux::build::initial_guess;
+use crate::mux::pipeline::{self, INTERRUPTED, MethodResult, RoundOptions, RunOptions, SolveStatus};
+use crate::mux::rounding::CiaLimits;
+use crate::output::{self, csvio};
+use crate::scenario::{self, Ensemble, InputError};
+use crate::verify;
+use clap::{Parser, Subcommand};
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+/// Optimal multiplexed control of plant ensembles on matrix Lie groups.
+#[derive(Parser, Debug)]
+#[command(name = "mux-ocp", version, about, long_about = None)]
+pub struct Cli {
+    /// Subcommand.
+    #[command(subcommand)]
+    pub cmd: Cmd,
+}
+
+/// Subcommands.
+#[derive(Subcommand, Debug)]
+pub enum Cmd {
+    /// Solve a scenario and write DIR/<stem>.csv and DIR/<stem>.json.
+    ///
+    /// Examples:
+    ///   mux-ocp solve scenarios/two_satellites.toml --out-dir out
+    ///   mux-ocp solve scenarios/two_satellites.toml --method zstate --json
+    Solve(SolveArgs),
+    /// Check a trajectory CSV: primal checks and optimality certificates.
+    ///
+    /// Example: mux-ocp verify out/two_satellites.csv --json
+    Verify(VerifyArgs),
+    /// Validate a scenario without solving (every message solve would give).
+    Check {
+        /// Scenario files.
+        #[arg(required = true)]
+        scenarios: Vec<PathBuf>,
+    },
+    /// List the models, their parameters, components and CSV columns.
+    Models,
+}
+
+/// `solve` arguments.
+#[derive(clap::Args, Debug)]
+pub struct SolveArgs {
+    /// Scenario file.
+    pub scenario: PathBuf,
+    /// Output folder (created if missing).
+    #[arg(long, default_value = "out")]
+    pub out_dir: PathBuf,
+    /// Method: pipeline (default), relax, schedule, zstate, mpcc. Overrides [solver].method.
+    #[arg(long)]
+    pub method: Option<String>,
+    /// One JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Start from this trajectory CSV (its schedule and states).
+    #[arg(long)]
+    pub warm_start: Option<PathBuf>,
+    /// Schedule for --method schedule: a trajectory CSV whose `active` column (or nonzero
+    /// controls) gives the plant driven at each step.
+    #[arg(long)]
+    pub schedule: Option<PathBuf>,
+    /// Maximum number of schedule switches (rounding by combinatorial integral approximation).
+    #[arg(long)]
+    pub max_switches: Option<usize>,
+    /// Minimum dwell (steps) of every activation (rounding by CIA).
+    #[arg(long)]
+    pub min_dwell: Option<usize>,
+    /// CPU-time limit per Ipopt run, seconds.
+    #[arg(long)]
+    pub time_limit: Option<f64>,
+    /// Keep Ipopt's full output in this file.
+    #[arg(long)]
+    pub ipopt_log: Option<PathBuf>,
+    /// No progress on stderr.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// `verify` arguments.
+#[derive(clap::Args, Debug)]
+pub struct VerifyArgs {
+    /// Trajectory CSV.
+    pub trajectory: PathBuf,
+    /// Scenario (default: the copy recorded in <stem>.json beside the CSV).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Primal feasibility tolerance.
+    #[arg(long, default_value_t = 1e-7)]
+    pub tol: f64,
+}
+
+/// Exit: bad input.
+pub const EXIT_INPUT: u8 = 2;
+
+/// Entry point of the binary.
+pub fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { EXIT_INPUT } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    let _ = ctrlc::set_handler(|| {
+        if INTERRUPTED.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+    });
+    match run(cli) {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            eprintln!("mux-ocp: {e}");
+            ExitCode::from(EXIT_INPUT)
+        }
+    }
+}
+
+/// Run a parsed command; Err is a bad input (exit 2).
+pub fn run(cli: Cli) -> Result<u8, InputError> {
+    match cli.cmd {
+        Cmd::Solve(a) => solve(a),
+        Cmd::Verify(a) => verify_cmd(a),
+        Cmd::Check { scenarios } => {
+            for s in &scenarios {
+                let e = scenario::load(s)?;
+                eprintln!(
+                    "{}: ok ({} plants, N = {}, h = {}, m = {})",
+                    s.display(),
+                    e.plants.len(),
+                    e.n,
+                    e.h,
+                    e.m
+                );
+            }
+            Ok(0)
+        }
+        Cmd::Models => {
+            for m in crate::plant::all_models() {
+                println!("{} (group {}):", m.name, m.group);
+                println!(
+                    "  parameters: inertia (default 1){}",
+                    if m.name == "uw_vehicle" {
+                        ", mass (default 1)"
+                    } else {
+                        ""
+                    }
+                );
+                println!(
+                    "  state keys (initial/final/bounds): angle_deg | angle, {}",
+                    m.group_extra
+                        .iter()
+                        .chain(m.euclid)
+                        .copied()
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+                println!("  controls (bounds required): {}", m.controls.join(", "));
+                let cols: Vec<&str> = ["R11", "R12", "R21", "R22"]
+                    .iter()
+                    .copied()
+                    .chain(m.group_extra.iter().copied())
+                    .chain(m.euclid.iter().copied())
+                    .chain(m.controls.iter().copied())
+                    .collect();
+                println!("  CSV columns: <plant>.{{{}}}", cols.join(","));
+            }
+            Ok(0)
+        }
+    }
+}
+
+fn input(msg: String) -> InputError {
+    InputError(msg)
+}
+
+/// Ipopt options from the scenario and the command line, after our defaults.
+fn ipopt_options(ens: &Ensemble, time_limit: Option<f64>) -> Result<Vec<(String, OptValue)>, InputError> {
+    let s = &ens.solver;
+    let mut o: Vec<(String, OptValue)> = vec![
+        ("tol".into(), OptValue::Num(s.tol.unwrap_or(1e-8))),
+        ("max_iter".into(), OptValue::Int(s.max_iter.unwrap_or(3000))),
+        ("mu_strategy".into(), OptValue::Str("adaptive".into())),
+    ];
+    if let Some(t) = time_limit.or(s.time_limit) {
+        if !(t > 0.0 && t.is_finite()) {
+            return Err(input(format!("time limit must be > 0 seconds, got {t}")));
+        }
+        o.push(("max_cpu_time".into(), OptValue::Num(t)));
+    }
+    for (k, v) in &s.ipopt {
+        let ov = match v {
+            toml::Value::String(x) => OptValue::Str(x.clone()),
+            toml::Value::Integer(i) => OptValue::Int(*i),
+            toml::Value::Float(f) => OptValue::Num(*f),
+            _ => {
+                return Err(input(format!(
+                    "{}: `solver.ipopt.{k}`: must be a string, integer or float",
+                    ens.path.display()
+                )));
+            }
+        };
+        o.retain(|(kk, _)| kk != k);
+        o.push((k.clone(), ov));
+    }
+    Ok(o)
+}
+
+fn stem(p: &Path) -> String {
+    p.file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "scenario".into())
+}
+
+fn solve(a: SolveArgs) -> Result<u8, InputError> {
+    let t0 = Instant::now();
+    let ens = scenario::load(&a.scenario)?;
+    let method = a
+        .method
+        .clone()
+        .or(ens.solver.method.clone())
+        .unwrap_or_else(|| "pipeline".into());
+    let valid = ["pipeline", "relax", "schedule", "zstate", "mpcc"];
+    if !valid.contains(&method.as_str()) {
+        return Err(input(format!("unknown method {method:?}; valid: {}", valid.join(", "))));
+    }
+    let opts = RunOptions {
+        ipopt: ipopt_options(&ens, a.time_limit)?,
+        log: crate::ipopt::LogTarget {
+            file: a.ipopt_log.clone(),
+        },
+        quiet: a.quiet,
+    };
+    let warm = match &a.warm_start {
+        Some(p) => Some(csvio::read(p, &ens)?.0),
+        None => None,
+    };
+    let cia = if a.max_switches.is_some() || a.min_dwell.is_some() {
+        if ens.m != 1 {
+            return Err(input("--max-switches/--min-dwell need max_active = 1".into()));
+        }
+        Some(CiaLimits {
+            max_switches: a.max_switches,
+            min_dwell: a.min_dwell.unwrap_or(1),
+        })
+    } else {
+        None
+    };
+    std::fs::create_dir_all(&a.out_dir)
+        .map_err(|e| input(format!("{}: cannot create output folder: {e}", a.out_dir.display())))?;
+    if !a.quiet {
+        eprintln!(
+            "mux-ocp: solving {} ({} plants, N = {}, h = {}) with method {method}",
+            a.scenario.display(),
+            ens.plants.len(),
+            ens.n,
+            ens.h
+        );
+    }
+    let res: Result<MethodResult, pipeline::RunError> = match method.as_str() {
+        "zstate" => pipeline::zstate(&ens, warm.as_ref(), &opts),
+        "mpcc" => pipeline::mpcc(&ens, warm.as_ref(), &opts),
+        "relax" => pipeline::relax(&ens, warm.as_ref(), &opts),
+        "schedule" => {
+            let src = a.schedule.as_ref().or(a.warm_start.as_ref()).ok_or_else(|| {
+                input("--method schedule needs --schedule FILE (a trajectory CSV) or --warm-start FILE".into())
+            })?;
+            let (st, _) = csvio::read(src, &ens)?;
+            let mask = st.schedule();
+            let start = warm.clone().unwrap_or_else(|| initial_guess(&ens, Some(&mask)));
+            let mut phases = vec![];
+            pipeline::schedule(&ens, mask, &start, &opts, false, &mut phases).map(|(traj, status, adj, _)| {
+                MethodResult {
+                    traj,
+                    status,
+                    phases,
+                    lower_bound: None,
+                    relaxed: None,
+                    adjoints: adj,
+                    improved_steps: 0,
+                }
+            })
+        }
+        _ => pipeline::pipeline(&ens, warm.as_ref(), &opts, RoundOptions { cia }),
+    };
+    let res = match res {
+        Ok(r) => r,
+        Err(e) => {
+            if e.0.contains("Ipopt rejected option") {
+                return Err(input(format!("{}: {}", a.scenario.display(), e.0)));
+            }
+            eprintln!("mux-ocp: {}", e.0);
+            return Ok(1);
+        }
+    };
+    let interrupted = res.status == SolveStatus::Interrupted || INTERRUPTED.load(Ordering::SeqCst);
+    let primal = verify::primal::check(&ens, &res.traj, 1e-7);
+    let st = stem(&a.scenario);
+    let csv_path = a.out_dir.join(format!("{st}.csv"));
+    let json_path = a.out_dir.join(format!("{st}.json"));
+    let mut relaxed_path = None;
+    let objective = primal.cost;
+    let gap = res.lower_bound.map(|lb| {
+        if objective.abs() > 0.0 {
+            (objective - lb) / objective.abs()
+        } else {
+            0.0
+        }
+    });
+    let iterations: usize = res.phases.iter().map(|p| p.iterations).sum();
+    let status = if interrupted {
+        SolveStatus::Interrupted
+    } else {
+        res.status
+    };
+    let ok = status.is_solved() && primal.feasible && primal.multiplexed;
+    let wall = t0.elapsed().as_secs_f64();
+    let mut summary = json!({
+        "scenario": ens.name,
+        "scenario_file": a.scenario.display().to_string(),
+        "method": method,
+        "status": status.name(),
+        "result": if interrupted { "interrupted" } else if ok { "ok" } else { "not_ok" },
+        "objective": objective,
+        "lower_bound": res.lower_bound,
+        "gap": gap,
+        "multiplex_violation": primal.multiplex_violation,
+        "max_dynamics_residual": primal.max_dynamics_residual,
+        "feasible": primal.feasible,
+        "multiplexed": primal.multiplexed,
+        "switches": primal.switches,
+        "improved_steps": res.improved_steps,
+        "iterations": iterations,
+        "wall_seconds": wall,
+        "trajectory": csv_path.display().to_string(),
+        "phases": res.phases,
+        "primal": primal,
+        "version": env!("CARGO_PKG_VERSION"),
+    });
+    let write = |p: &Path, s: &str| {
+        output::write_atomic(p, s.as_bytes()).map_err(|e| input(format!("{}: cannot write: {e}", p.display())))
+    };
+    // An interrupted run writes its iterate under a separate name, so a complete earlier
+    // result of the same scenario is never replaced by a partial one.
+    let (csv_path, json_path) = if interrupted {
+        (
+            a.out_dir.join(format!("{st}.interrupted.csv")),
+            a.out_dir.join(format!("{st}.interrupted.json")),
+        )
+    } else {
+        (csv_path, json_path)
+    };
+    summary["trajectory"] = json!(csv_path.display().to_string());
+    if let Some(r) = &res.relaxed
+        && method != "relax"
+    {
+        let p = a.out_dir.join(format!("{st}.relaxed.csv"));
+        write(&p, &csvio::to_csv(&ens, r))?;
+        relaxed_path = Some(p.display().to_string());
+    }
+    summary["relaxed_trajectory"] = json!(relaxed_path);
+    write(&csv_path, &csvio::to_csv(&ens, &res.traj))?;
+    let mut meta = summary.clone();
+    meta["scenario_toml"] = json!(std::fs::read_to_string(&a.scenario).unwrap_or_default());
+    write(&json_path, &serde_json::to_string_pretty(&meta).unwrap_or_default())?;
+    if !a.quiet {
+        eprintln!(
+            "mux-ocp: {} status {}, objective {:.6e}{}, multiplex_violation {:.1e}, max dynamics residual {:.1e}, {} switches, {:.2} s",
+            ens.name,
+            status.name(),
+            objective,
+            match (res.lower_bound, gap) {
+                (Some(lb), Some(g)) => format!(" (bound {lb:.6e}, gap {:.3}%)", g * 100.0),
+                _ => String::new(),
+            },
+            primal.multiplex_violation,
+            primal.max_dynamics_residual,
+            primal.switches,
+            wall
+        );
+        eprintln!("mux-ocp: wrote {} and {}", csv_path.display(), json_path.display());
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&summary).unwrap_or_default());
+    }
+    Ok(if interrupted {
+        130
+    } else if ok {
+        0
+    } else {
+        1
+    })
+}
+
+/// Scenario for a trajectory: --scenario, or the copy in <stem>.json beside the CSV.
+fn scenario_for(traj: &Path, given: Option<&PathBuf>) -> Result<Ensemble, InputError> {
+    if let Some(s) = given {
+        return scenario::load(s);
+    }
+    let meta = traj.with_extension("json");
+    let text = std::fs::read_to_string(&meta).map_err(|_| {
+        input(format!(
+            "{}: no --scenario given and no {} beside it (written by `mux-ocp solve`)",
+            traj.display(),
+            meta.display()
+        ))
+    })?;
+    let v: Value =
+        serde_json::from_str(&text).map_err(|e| input(format!("{}: not valid JSON: {e}", meta.display())))?;
+    let toml_text = v["scenario_toml"]
+        .as_str()
+        .ok_or_else(|| input(format!("{}: no `scenario_toml` field", meta.display())))?;
+    let name = v["scenario_file"].as_str().unwrap_or("scenario.toml");
+    scenario::parse(toml_text, Path::new(&format!("{} (copy in {})", name, meta.display())))
+}
+
+fn verify_cmd(a: VerifyArgs) -> Result<u8, InputError> {
+    let ens = scenario_for(&a.trajectory, a.scenario.as_ref())?;
+    let (traj, extras) = csvio::read(&a.trajectory, &ens)?;
+    let mut primal = verify::primal::check(&ens, &traj, a.tol);
+    primal.group_drift = primal.group_drift.max(extras.matrix_drift);
+    primal.feasible &= primal.group_drift <= a.tol.max(1e-9);
+    let pass = primal.feasible && primal.multiplexed;
+    let out = json!({
+        "trajectory": a.trajectory.display().to_string(),
+        "scenario": ens.name,
+        "verdict": if pass { "pass" } else { "fail" },
+        "primal": primal,
+        "active_column_mismatch_steps": extras.active_mismatch,
+    });
+    eprintln!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
+    if a.json {
+        println!("{}", serde_json::to_string(&out).unwrap_or_default());
+    }
+    Ok(if pass { 0 } else { 1 })
+}

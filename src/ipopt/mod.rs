@@ -1,0 +1,451 @@
+//! Safe wrapper over Ipopt's C interface: an [`Nlp`] trait for the problem, a [`solve`]
+//! function that owns the `IpoptProblem`, and [`ReturnCode`], one-to-one with Ipopt's
+//! `ApplicationReturnStatus`. No panic ever unwinds across the FFI boundary: a panic or a
+//! non-finite value inside a callback is reported to Ipopt as a failed evaluation.
+
+pub mod sys;
+
+use std::ffi::CString;
+use std::os::raw::c_void;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+
+/// A nonlinear program in Ipopt's form: min f(x) s.t. g_L <= g(x) <= g_U, x_L <= x <= x_U.
+/// Sparse structures use 0-based (row, col) triplets; the Hessian lists its lower triangle.
+pub trait Nlp {
+    /// Number of variables.
+    fn n(&self) -> usize;
+    /// Number of constraints.
+    fn m(&self) -> usize;
+    /// Variable bounds (x_L, x_U); +-1e20 or beyond means none.
+    fn var_bounds(&self) -> (Vec<f64>, Vec<f64>);
+    /// Constraint bounds (g_L, g_U).
+    fn con_bounds(&self) -> (Vec<f64>, Vec<f64>);
+    /// Jacobian sparsity (rows, cols).
+    fn jac_structure(&self) -> (Vec<usize>, Vec<usize>);
+    /// Lower-triangle Hessian sparsity (rows, cols) with row >= col.
+    fn hess_structure(&self) -> (Vec<usize>, Vec<usize>);
+    /// Objective value.
+    fn f(&mut self, x: &[f64]) -> f64;
+    /// Objective gradient.
+    fn grad_f(&mut self, x: &[f64], g: &mut [f64]);
+    /// Constraint values.
+    fn g(&mut self, x: &[f64], g: &mut [f64]);
+    /// Jacobian values in the order of `jac_structure`.
+    fn jac_values(&mut self, x: &[f64], v: &mut [f64]);
+    /// Hessian of sigma*f + sum lambda_k g_k, in the order of `hess_structure`.
+    fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]);
+    /// Called once per Ipopt iteration; return false to stop.
+    fn intermediate(&mut self, _info: &IterInfo) -> bool {
+        true
+    }
+}
+
+/// What Ipopt reports once per iteration.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct IterInfo {
+    /// 0 regular, 1 restoration phase.
+    pub alg_mod: i32,
+    /// Iteration number.
+    pub iter: i32,
+    /// Objective (scaled problem as Ipopt sees it).
+    pub obj: f64,
+    /// Primal infeasibility.
+    pub inf_pr: f64,
+    /// Dual infeasibility.
+    pub inf_du: f64,
+    /// Barrier parameter.
+    pub mu: f64,
+    /// log10-free regularization size (0 when no inertia correction).
+    pub regularization: f64,
+}
+
+/// Ipopt's `ApplicationReturnStatus`, one-to-one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[allow(missing_docs)]
+pub enum ReturnCode {
+    SolveSucceeded,
+    SolvedToAcceptableLevel,
+    InfeasibleProblemDetected,
+    SearchDirectionBecomesTooSmall,
+    DivergingIterates,
+    UserRequestedStop,
+    FeasiblePointFound,
+    MaximumIterationsExceeded,
+    RestorationFailed,
+    ErrorInStepComputation,
+    MaximumCpuTimeExceeded,
+    NotEnoughDegreesOfFreedom,
+    InvalidProblemDefinition,
+    InvalidOption,
+    InvalidNumberDetected,
+    UnrecoverableException,
+    NonIpoptExceptionThrown,
+    InsufficientMemory,
+    InternalError,
+    /// A code this binding does not know.
+    Unknown(i32),
+}
+
+impl ReturnCode {
+    /// Map Ipopt's integer code.
+    pub fn from_code(c: i32) -> Self {
+        use ReturnCode::*;
+        match c {
+            0 => SolveSucceeded,
+            1 => SolvedToAcceptableLevel,
+            2 => InfeasibleProblemDetected,
+            3 => SearchDirectionBecomesTooSmall,
+            4 => DivergingIterates,
+            5 => UserRequestedStop,
+            6 => FeasiblePointFound,
+            -1 => MaximumIterationsExceeded,
+            -2 => RestorationFailed,
+            -3 => ErrorInStepComputation,
+            -4 => MaximumCpuTimeExceeded,
+            -10 => NotEnoughDegreesOfFreedom,
+            -11 => InvalidProblemDefinition,
+            -12 => InvalidOption,
+            -13 => InvalidNumberDetected,
+            -100 => UnrecoverableException,
+            -101 => NonIpoptExceptionThrown,
+            -102 => InsufficientMemory,
+            -199 => InternalError,
+            other => Unknown(other),
+        }
+    }
+    /// Ipopt's own name for the code.
+    pub fn name(&self) -> String {
+        format!("{self:?}")
+    }
+}
+
+/// An option value passed to Ipopt.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OptValue {
+    /// String option.
+    Str(String),
+    /// Integer option.
+    Int(i64),
+    /// Floating-point option.
+    Num(f64),
+}
+
+/// Result of one Ipopt run.
+#[derive(Debug, Clone)]
+pub struct Solution {
+    /// Ipopt's return code.
+    pub code: ReturnCode,
+    /// Final iterate.
+    pub x: Vec<f64>,
+    /// Final objective.
+    pub obj: f64,
+    /// Constraint multipliers.
+    pub mult_g: Vec<f64>,
+    /// Lower-bound multipliers (>= 0).
+    pub mult_x_l: Vec<f64>,
+    /// Upper-bound multipliers (>= 0).
+    pub mult_x_u: Vec<f64>,
+    /// Iterations (from the intermediate callback).
+    pub iterations: usize,
+    /// Iterations in which Ipopt regularized the KKT matrix (inertia corrections).
+    pub regularized_iterations: usize,
+    /// Seconds spent in our callbacks.
+    pub callback_seconds: f64,
+    /// Number of failed evaluations reported to Ipopt (NaN/inf or panic).
+    pub failed_evaluations: usize,
+}
+
+/// Error before Ipopt ran.
+#[derive(Debug)]
+pub enum SetupError {
+    /// Ipopt rejected an option (unknown name or wrong type).
+    BadOption(String),
+    /// Ipopt could not create the problem.
+    Create,
+    /// The log file could not be opened.
+    LogFile(String),
+}
+
+impl std::fmt::Display for SetupError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SetupError::BadOption(s) => write!(f, "Ipopt rejected option {s}"),
+            SetupError::Create => write!(f, "Ipopt could not create the problem"),
+            SetupError::LogFile(s) => write!(f, "Ipopt could not open log file {s}"),
+        }
+    }
+}
+impl std::error::Error for SetupError {}
+
+struct Ctx<'a> {
+    nlp: &'a mut dyn Nlp,
+    iterations: usize,
+    regularized: usize,
+    cb_time: f64,
+    failed: usize,
+}
+
+fn guard<F: FnOnce(&mut Ctx) -> bool>(ud: sys::UserDataPtr, f: F) -> sys::Bool {
+    // SAFETY: user_data is the &mut Ctx passed to IpoptSolve, alive for the whole solve.
+    let ctx = unsafe { &mut *(ud as *mut Ctx) };
+    let t0 = std::time::Instant::now();
+    let ok = catch_unwind(AssertUnwindSafe(|| f(&mut *ctx))).unwrap_or(false);
+    ctx.cb_time += t0.elapsed().as_secs_f64();
+    if !ok {
+        ctx.failed += 1;
+    }
+    ok as sys::Bool
+}
+
+fn all_finite(v: &[f64]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+extern "C" fn cb_f(n: sys::Index, x: *mut f64, _new: sys::Bool, obj: *mut f64, ud: sys::UserDataPtr) -> sys::Bool {
+    guard(ud, |c| {
+        // SAFETY: Ipopt passes arrays of the sizes it was given.
+        let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
+        let v = c.nlp.f(x);
+        unsafe { *obj = v };
+        v.is_finite()
+    })
+}
+
+extern "C" fn cb_grad_f(n: sys::Index, x: *mut f64, _new: sys::Bool, g: *mut f64, ud: sys::UserDataPtr) -> sys::Bool {
+    guard(ud, |c| {
+        let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
+        let g = unsafe { std::slice::from_raw_parts_mut(g, n as usize) };
+        c.nlp.grad_f(x, g);
+        all_finite(g)
+    })
+}
+
+extern "C" fn cb_g(
+    n: sys::Index,
+    x: *mut f64,
+    _new: sys::Bool,
+    m: sys::Index,
+    g: *mut f64,
+    ud: sys::UserDataPtr,
+) -> sys::Bool {
+    guard(ud, |c| {
+        let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
+        let g = unsafe { std::slice::from_raw_parts_mut(g, m as usize) };
+        c.nlp.g(x, g);
+        all_finite(g)
+    })
+}
+
+extern "C" fn cb_jac(
+    n: sys::Index,
+    x: *mut f64,
+    _new: sys::Bool,
+    _m: sys::Index,
+    nele: sys::Index,
+    irow: *mut sys::Index,
+    jcol: *mut sys::Index,
+    values: *mut f64,
+    ud: sys::UserDataPtr,
+) -> sys::Bool {
+    guard(ud, |c| {
+        if values.is_null() {
+            let (r, cc) = c.nlp.jac_structure();
+            let ir = unsafe { std::slice::from_raw_parts_mut(irow, nele as usize) };
+            let jc = unsafe { std::slice::from_raw_parts_mut(jcol, nele as usize) };
+            for k in 0..nele as usize {
+                ir[k] = r[k] as sys::Index;
+                jc[k] = cc[k] as sys::Index;
+            }
+            true
+        } else {
+            let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
+            let v = unsafe { std::slice::from_raw_parts_mut(values, nele as usize) };
+            c.nlp.jac_values(x, v);
+            all_finite(v)
+        }
+    })
+}
+
+extern "C" fn cb_h(
+    n: sys::Index,
+    x: *mut f64,
+    _new: sys::Bool,
+    sigma: f64,
+    m: sys::Index,
+    lambda: *mut f64,
+    _new_l: sys::Bool,
+    nele: sys::Index,
+    irow: *mut sys::Index,
+    jcol: *mut sys::Index,
+    values: *mut f64,
+    ud: sys::UserDataPtr,
+) -> sys::Bool {
+    guard(ud, |c| {
+        if values.is_null() {
+            let (r, cc) = c.nlp.hess_structure();
+            let ir = unsafe { std::slice::from_raw_parts_mut(irow, nele as usize) };
+            let jc = unsafe { std::slice::from_raw_parts_mut(jcol, nele as usize) };
+            for k in 0..nele as usize {
+                ir[k] = r[k] as sys::Index;
+                jc[k] = cc[k] as sys::Index;
+            }
+            true
+        } else {
+            let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
+            let l = unsafe { std::slice::from_raw_parts(lambda, m as usize) };
+            let v = unsafe { std::slice::from_raw_parts_mut(values, nele as usize) };
+            c.nlp.hess_values(x, sigma, l, v);
+            all_finite(v)
+        }
+    })
+}
+
+extern "C" fn cb_iter(
+    alg_mod: sys::Index,
+    iter: sys::Index,
+    obj: f64,
+    inf_pr: f64,
+    inf_du: f64,
+    mu: f64,
+    _d_norm: f64,
+    reg: f64,
+    _alpha_du: f64,
+    _alpha_pr: f64,
+    _ls: sys::Index,
+    ud: sys::UserDataPtr,
+) -> sys::Bool {
+    let ctx = unsafe { &mut *(ud as *mut Ctx) };
+    ctx.iterations = iter.max(0) as usize;
+    if reg > 0.0 {
+        ctx.regularized += 1;
+    }
+    let info = IterInfo {
+        alg_mod,
+        iter,
+        obj,
+        inf_pr,
+        inf_du,
+        mu,
+        regularization: reg,
+    };
+    catch_unwind(AssertUnwindSafe(|| ctx.nlp.intermediate(&info))).unwrap_or(false) as sys::Bool
+}
+
+/// Where Ipopt's own output goes.
+#[derive(Debug, Clone, Default)]
+pub struct LogTarget {
+    /// A file that receives Ipopt's full output (print level 5).
+    pub file: Option<std::path::PathBuf>,
+}
+
+/// Solve `nlp` from `x0` with the given options. Ipopt's console output is off (print_level 0,
+/// no banner) unless the options say otherwise; `log.file` receives the full log.
+pub fn solve(
+    nlp: &mut dyn Nlp,
+    x0: &[f64],
+    options: &[(String, OptValue)],
+    log: &LogTarget,
+) -> Result<Solution, SetupError> {
+    let n = nlp.n();
+    let m = nlp.m();
+    let (mut xl, mut xu) = nlp.var_bounds();
+    let (mut gl, mut gu) = nlp.con_bounds();
+    let nj = nlp.jac_structure().0.len();
+    let nh = nlp.hess_structure().0.len();
+    // SAFETY: arrays are of the stated sizes; Ipopt copies them.
+    let prob = unsafe {
+        sys::CreateIpoptProblem(
+            n as sys::Index,
+            xl.as_mut_ptr(),
+            xu.as_mut_ptr(),
+            m as sys::Index,
+            gl.as_mut_ptr(),
+            gu.as_mut_ptr(),
+            nj as sys::Index,
+            nh as sys::Index,
+            0,
+            cb_f,
+            cb_g,
+            cb_grad_f,
+            cb_jac,
+            cb_h,
+        )
+    };
+    if prob.is_null() {
+        return Err(SetupError::Create);
+    }
+    struct Owner(sys::IpoptProblem);
+    impl Drop for Owner {
+        fn drop(&mut self) {
+            // SAFETY: created above, freed once.
+            unsafe { sys::FreeIpoptProblem(self.0) }
+        }
+    }
+    let owner = Owner(prob);
+    let set = |k: &str, v: &OptValue| -> bool {
+        let key = CString::new(k).unwrap_or_default();
+        // SAFETY: Ipopt copies the strings.
+        unsafe {
+            match v {
+                OptValue::Str(s) => {
+                    let val = CString::new(s.as_str()).unwrap_or_default();
+                    sys::AddIpoptStrOption(owner.0, key.as_ptr() as *mut _, val.as_ptr() as *mut _) != 0
+                }
+                OptValue::Int(i) => sys::AddIpoptIntOption(owner.0, key.as_ptr() as *mut _, *i as sys::Int) != 0,
+                OptValue::Num(x) => sys::AddIpoptNumOption(owner.0, key.as_ptr() as *mut _, *x) != 0,
+            }
+        }
+    };
+    set("print_level", &OptValue::Int(0));
+    set("sb", &OptValue::Str("yes".into()));
+    for (k, v) in options {
+        if !set(k, v) {
+            return Err(SetupError::BadOption(format!("`{k}` = {v:?}")));
+        }
+    }
+    if let Some(f) = &log.file {
+        let p = CString::new(f.to_string_lossy().as_bytes()).unwrap_or_default();
+        // SAFETY: path copied by Ipopt.
+        if unsafe { sys::OpenIpoptOutputFile(owner.0, p.as_ptr() as *mut _, 5) } == 0 {
+            return Err(SetupError::LogFile(f.display().to_string()));
+        }
+    }
+    unsafe { sys::SetIntermediateCallback(owner.0, cb_iter) };
+    let mut x = x0.to_vec();
+    let mut obj = f64::NAN;
+    let mut mult_g = vec![0.0; m];
+    let mut mxl = vec![0.0; n];
+    let mut mxu = vec![0.0; n];
+    let mut ctx = Ctx {
+        nlp,
+        iterations: 0,
+        regularized: 0,
+        cb_time: 0.0,
+        failed: 0,
+    };
+    // SAFETY: all arrays sized n or m; ctx outlives the call.
+    let code = unsafe {
+        sys::IpoptSolve(
+            owner.0,
+            x.as_mut_ptr(),
+            std::ptr::null_mut(),
+            &mut obj,
+            mult_g.as_mut_ptr(),
+            mxl.as_mut_ptr(),
+            mxu.as_mut_ptr(),
+            &mut ctx as *mut Ctx as *mut c_void,
+        )
+    };
+    Ok(Solution {
+        code: ReturnCode::from_code(code),
+        x,
+        obj,
+        mult_g,
+        mult_x_l: mxl,
+        mult_x_u: mxu,
+        iterations: ctx.iterations,
+        regularized_iterations: ctx.regularized,
+        callback_seconds: ctx.cb_time,
+        failed_evaluations: ctx.failed,
+    })
+}

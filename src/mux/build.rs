@@ -1,0 +1,436 @@
+//! Variable layout and NLP assembly for every formulation, starting points from the boundary
+//! conditions, and extraction of the trajectory from Ipopt's solution.
+//!
+//! Layout per step t = 0..N: [x_{1,t}, ..., x_{M,t}, z_t (zstate only)], then for t < N the
+//! control blocks [c_{1,t}, ..., c_{M,t}]: c = u (zstate, schedule, mpcc) or c = (v, w) (relax).
+
+use crate::ocp::{Builder, CtrlMap, ElementNlp, Kind};
+use crate::plant::Model;
+use crate::scenario::Ensemble;
+use crate::traj::Trajectory;
+
+/// Which NLP to build.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Formulation {
+    /// The paper's NLP (ProbFormulation_new): z_{t+1} = z_t + z(U_t), z_0 = z_N = 0.
+    ZState,
+    /// Partial outer convexification with w in [0, 1], sum_i w_{i,t} <= m.
+    Relax,
+    /// Fixed schedule mask[t][i]: inactive controls fixed at 0.
+    Schedule(Vec<Vec<bool>>),
+    /// Pairwise complementarity |u_i|^2 |u_j|^2 <= eps (scaled controls).
+    Mpcc(f64),
+}
+
+/// An assembled NLP with its layout.
+pub struct Built {
+    /// The NLP.
+    pub nlp: ElementNlp,
+    /// xi[i][t]: first variable of plant i's state at step t.
+    pub xi: Vec<Vec<usize>>,
+    /// ci[i][t]: first variable of plant i's control block at step t.
+    pub ci: Vec<Vec<usize>>,
+    /// zi[t]: first z variable at step t (zstate only).
+    pub zi: Vec<usize>,
+    /// Control map.
+    pub ctrl: CtrlMap,
+    /// First constraint row of plant i's dynamics at step t.
+    pub dyn_row: Vec<Vec<usize>>,
+}
+
+const INF: f64 = f64::INFINITY;
+
+/// State scales of a plant: 1 for group coordinates, the bound (or 1) for Euclidean ones.
+pub fn state_scale(p: &crate::scenario::Plant) -> Vec<f64> {
+    let nx = p.model.nx();
+    (0..nx)
+        .map(|k| {
+            let b = p.xlo[k].abs().max(p.xhi[k].abs());
+            if k >= p.model.euclid_offset() && b.is_finite() && b > 0.0 {
+                b
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
+/// Assemble the NLP for `form`.
+pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
+    let models: Vec<Model> = ens.plants.iter().map(|p| p.model.clone()).collect();
+    let mut b = Builder::new(models, ens.h);
+    let nn = ens.n;
+    let mm = ens.plants.len();
+    let ctrl = if *form == Formulation::Relax {
+        CtrlMap::Relaxed
+    } else {
+        CtrlMap::Direct
+    };
+    let mut xi = vec![vec![0; nn + 1]; mm];
+    let mut ci = vec![vec![0; nn]; mm];
+    let mut zi = vec![];
+    let sscale: Vec<Vec<f64>> = ens.plants.iter().map(state_scale).collect();
+    for t in 0..=nn {
+        for (i, p) in ens.plants.iter().enumerate() {
+            let nx = p.model.nx();
+            let (lo, hi): (Vec<f64>, Vec<f64>) = if t == 0 {
+                (p.x0.clone(), p.x0.clone())
+            } else if t == nn {
+                (0..nx)
+                    .map(|k| {
+                        let group = k < p.model.euclid_offset();
+                        if !group && !p.xf[k].is_nan() {
+                            (p.xf[k], p.xf[k])
+                        } else {
+                            (p.xlo[k], p.xhi[k])
+                        }
+                    })
+                    .unzip()
+            } else {
+                (p.xlo.clone(), p.xhi.clone())
+            };
+            xi[i][t] = b.vars(&sscale[i], &lo, &hi);
+        }
+        if *form == Formulation::ZState {
+            let fixed = t == 0 || t == nn;
+            let (lo, hi) = if fixed { (0.0, 0.0) } else { (-INF, INF) };
+            zi.push(b.vars(&[1.0, 1.0], &[lo, lo], &[hi, hi]));
+        }
+        if t < nn {
+            for (i, p) in ens.plants.iter().enumerate() {
+                let us = p.uscale();
+                let (mut lo, mut hi) = (p.ulo.clone(), p.uhi.clone());
+                if let Formulation::Schedule(mask) = form
+                    && !mask[t][i]
+                {
+                    lo.iter_mut().for_each(|v| *v = 0.0);
+                    hi.iter_mut().for_each(|v| *v = 0.0);
+                }
+                let mut sc = us.clone();
+                if ctrl == CtrlMap::Relaxed {
+                    sc.push(1.0);
+                    lo.push(0.0);
+                    hi.push(1.0);
+                }
+                ci[i][t] = b.vars(&sc, &lo, &hi);
+            }
+        }
+    }
+    // constraints, in time order
+    let mut dyn_row = vec![vec![0; nn]; mm];
+    for t in 0..nn {
+        for (i, p) in ens.plants.iter().enumerate() {
+            let nx = p.model.nx();
+            let nc = p.model.nu() + (ctrl == CtrlMap::Relaxed) as usize;
+            let mut vars: Vec<usize> = (xi[i][t]..xi[i][t] + nx).collect();
+            vars.extend(ci[i][t]..ci[i][t] + nc);
+            vars.extend(xi[i][t + 1]..xi[i][t + 1] + nx);
+            let rs: Vec<f64> = sscale[i].iter().map(|s| 1.0 / s).collect();
+            dyn_row[i][t] = b.constraint(
+                Kind::Dynamics { plant: i, ctrl },
+                vars,
+                rs,
+                &vec![0.0; nx],
+                &vec![0.0; nx],
+            );
+            let mut cv: Vec<usize> = (ci[i][t]..ci[i][t] + p.model.nu()).collect();
+            if ctrl == CtrlMap::Relaxed {
+                cv.push(ci[i][t] + p.model.nu());
+            }
+            b.objective(
+                Kind::Cost {
+                    weights: p.r.clone(),
+                    ctrl,
+                },
+                cv,
+            );
+        }
+        match form {
+            Formulation::ZState => {
+                let mut vars: Vec<usize> = vec![zi[t], zi[t] + 1];
+                let mut nus = vec![];
+                let mut umax = vec![];
+                for (i, p) in ens.plants.iter().enumerate() {
+                    vars.extend(ci[i][t]..ci[i][t] + p.model.nu());
+                    nus.push(p.model.nu());
+                    umax.extend(p.uscale());
+                }
+                vars.extend([zi[t + 1], zi[t + 1] + 1]);
+                b.constraint(
+                    Kind::ZState { nus, umax, m: ens.m },
+                    vars,
+                    vec![1.0, 1.0],
+                    &[0.0, 0.0],
+                    &[0.0, 0.0],
+                );
+            }
+            Formulation::Relax => {
+                let vars: Vec<usize> = ens
+                    .plants
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| ci[i][t] + p.model.nu())
+                    .collect();
+                b.constraint(Kind::SumW, vars, vec![1.0], &[-INF], &[ens.m as f64]);
+            }
+            Formulation::Mpcc(eps) if ens.m == 1 => {
+                for i in 0..mm {
+                    for j in i + 1..mm {
+                        let (pi, pj) = (&ens.plants[i], &ens.plants[j]);
+                        let mut vars: Vec<usize> = (ci[i][t]..ci[i][t] + pi.model.nu()).collect();
+                        vars.extend(ci[j][t]..ci[j][t] + pj.model.nu());
+                        let mut umax = pi.uscale();
+                        umax.extend(pj.uscale());
+                        b.constraint(
+                            Kind::Pair {
+                                ni: pi.model.nu(),
+                                umax,
+                            },
+                            vars,
+                            vec![1.0],
+                            &[-INF],
+                            &[*eps],
+                        );
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    for (i, p) in ens.plants.iter().enumerate() {
+        if p.final_group_fixed() {
+            let gd = p.model.group_dim();
+            let ng = p.model.euclid_offset();
+            let vars: Vec<usize> = (xi[i][nn]..xi[i][nn] + ng).collect();
+            b.constraint(
+                Kind::TerminalGroup {
+                    plant: i,
+                    target: p.xf[..ng].to_vec(),
+                },
+                vars,
+                vec![1.0; gd],
+                &vec![0.0; gd],
+                &vec![0.0; gd],
+            );
+        }
+    }
+    let obj_scale = 1.0
+        / ens
+            .plants
+            .iter()
+            .map(|p| p.r.iter().zip(p.uscale()).map(|(r, u)| r * u * u).fold(0.0, f64::max))
+            .fold(0.0, f64::max);
+    let nlp = b.build(obj_scale);
+    Built {
+        nlp,
+        xi,
+        ci,
+        zi,
+        ctrl,
+        dyn_row,
+    }
+}
+
+impl Built {
+    /// Physical variable vector from a trajectory (z recomputed from controls; relaxed
+    /// blocks from `traj.w` when present, else w = m/M and v = u / w clipped).
+    pub fn pack(&self, ens: &Ensemble, traj: &Trajectory) -> Vec<f64> {
+        let mut x = vec![0.0; self.nlp.scale.len()];
+        let mm = ens.plants.len();
+        let mut z = [0.0, 0.0];
+        for t in 0..=ens.n {
+            for i in 0..mm {
+                x[self.xi[i][t]..self.xi[i][t] + traj.x[i][t].len()].copy_from_slice(&traj.x[i][t]);
+            }
+            if !self.zi.is_empty() {
+                x[self.zi[t]] = z[0];
+                x[self.zi[t] + 1] = z[1];
+            }
+            if t < ens.n {
+                let mut us = vec![];
+                let mut nus = vec![];
+                for (i, p) in ens.plants.iter().enumerate() {
+                    let nu = p.model.nu();
+                    let u = &traj.u[i][t];
+                    let c = self.ci[i][t];
+                    match self.ctrl {
+                        CtrlMap::Direct => x[c..c + nu].copy_from_slice(u),
+                        CtrlMap::Relaxed => {
+                            let w = traj
+                                .w
+                                .as_ref()
+                                .map(|w| w[i][t])
+                                .unwrap_or(ens.m as f64 / mm as f64)
+                                .clamp(0.0, 1.0);
+                            for k in 0..nu {
+                                x[c + k] = if w > 1e-12 {
+                                    (u[k] / w).clamp(p.ulo[k], p.uhi[k])
+                                } else {
+                                    0.0
+                                };
+                            }
+                            x[c + nu] = w;
+                        }
+                    }
+                    us.extend(u.iter().zip(p.uscale()).map(|(a, s)| a / s));
+                    nus.push(nu);
+                }
+                let dz = crate::ocp::z_map(&us, &nus, ens.m);
+                z[0] += dz[0];
+                z[1] += dz[1];
+            }
+        }
+        // keep the start inside the bounds
+        for k in 0..x.len() {
+            x[k] = x[k].clamp(self.nlp.xl[k], self.nlp.xu[k]);
+        }
+        x
+    }
+
+    /// Trajectory from a physical variable vector.
+    pub fn unpack(&self, ens: &Ensemble, x: &[f64]) -> Trajectory {
+        let mm = ens.plants.len();
+        let mut tx = vec![vec![]; mm];
+        let mut tu = vec![vec![]; mm];
+        let mut tw = vec![vec![]; mm];
+        for (i, p) in ens.plants.iter().enumerate() {
+            let nx = p.model.nx();
+            let nu = p.model.nu();
+            for t in 0..=ens.n {
+                tx[i].push(x[self.xi[i][t]..self.xi[i][t] + nx].to_vec());
+                if t < ens.n {
+                    let c = self.ci[i][t];
+                    match self.ctrl {
+                        CtrlMap::Direct => tu[i].push(x[c..c + nu].to_vec()),
+                        CtrlMap::Relaxed => {
+                            let w = x[c + nu];
+                            tu[i].push(x[c..c + nu].iter().map(|v| v * w).collect());
+                            tw[i].push(w);
+                        }
+                    }
+                }
+            }
+        }
+        Trajectory {
+            h: ens.h,
+            x: tx,
+            u: tu,
+            w: (self.ctrl == CtrlMap::Relaxed).then_some(tw),
+        }
+    }
+}
+
+/// A starting point built from the boundary conditions: a desired Euclidean profile (linear
+/// between the end values plus a sine bump sized to cover the group distance), tracked by
+/// simulating the model forward with clipped controls; plants not in `mask` coast.
+pub fn initial_guess(ens: &Ensemble, mask: Option<&[Vec<bool>]>) -> Trajectory {
+    let nn = ens.n;
+    let h = ens.h;
+    let mm = ens.plants.len();
+    let mut tx = vec![vec![]; mm];
+    let mut tu = vec![vec![]; mm];
+    let ssum: f64 = (0..nn)
+        .map(|t| (std::f64::consts::PI * t as f64 / nn as f64).sin())
+        .sum::<f64>()
+        .max(1e-12);
+    for (i, p) in ens.plants.iter().enumerate() {
+        let md = &p.model;
+        let eo = md.euclid_offset();
+        let nx = md.nx();
+        let j = md.inertia();
+        // end values of the Euclidean part (free -> initial)
+        let ef: Vec<f64> = (eo..nx)
+            .map(|k| if p.xf[k].is_nan() { p.x0[k] } else { p.xf[k] })
+            .collect();
+        let e0: Vec<f64> = p.x0[eo..].to_vec();
+        // group distance
+        let (dth, dp) = if p.final_group_fixed() {
+            let mut err = vec![0.0; md.group_dim()];
+            md.group_error(&p.x0, &p.xf[..eo], &mut err);
+            let dp = if eo > 2 {
+                [p.xf[2] - p.x0[2], p.xf[3] - p.x0[3]]
+            } else {
+                [0.0, 0.0]
+            };
+            (-err[0], dp)
+        } else {
+            (0.0, [0.0, 0.0])
+        };
+        let lerp = |k: usize, t: usize| e0[k] + (ef[k] - e0[k]) * t as f64 / nn as f64;
+        let bump = |t: usize| (std::f64::consts::PI * t as f64 / nn as f64).sin();
+        let sum_lerp_pi: f64 = (0..nn).map(|t| lerp(0, t)).sum();
+        let a_pi = (dth * j / h - sum_lerp_pi) / ssum;
+        // world-frame velocity bump for the position (SE(2))
+        let th0 = p.x0[1].atan2(p.x0[0]);
+        let thf = th0 + dth;
+        let vw0 = [
+            th0.cos() * e0.get(1).copied().unwrap_or(0.0) - th0.sin() * e0.get(2).copied().unwrap_or(0.0),
+            th0.sin() * e0.get(1).copied().unwrap_or(0.0) + th0.cos() * e0.get(2).copied().unwrap_or(0.0),
+        ];
+        let vwf = [
+            thf.cos() * ef.get(1).copied().unwrap_or(0.0) - thf.sin() * ef.get(2).copied().unwrap_or(0.0),
+            thf.sin() * ef.get(1).copied().unwrap_or(0.0) + thf.cos() * ef.get(2).copied().unwrap_or(0.0),
+        ];
+        let a_v = [0, 1].map(|d| {
+            (dp[d] / h
+                - (0..nn)
+                    .map(|t| vw0[d] + (vwf[d] - vw0[d]) * t as f64 / nn as f64)
+                    .sum::<f64>())
+                / ssum
+        });
+        let mut x = p.x0.clone();
+        for t in 0..=nn {
+            tx[i].push(x.clone());
+            if t == nn {
+                break;
+            }
+            // desired Euclidean state at t+1
+            let tt = t + 1;
+            let mut des: Vec<f64> = (0..nx - eo).map(|k| lerp(k, tt)).collect();
+            des[0] += a_pi * bump(tt);
+            if nx - eo == 3 {
+                let fr = tt as f64 / nn as f64;
+                let vw = [0, 1].map(|d| vw0[d] + (vwf[d] - vw0[d]) * fr + a_v[d] * bump(tt));
+                let (c, s) = (x[0], x[1]);
+                des[1] = c * vw[0] + s * vw[1];
+                des[2] = -s * vw[0] + c * vw[1];
+            }
+            for k in 0..des.len() {
+                des[k] = des[k].clamp(p.xlo[eo + k] * 0.98, p.xhi[eo + k] * 0.98);
+            }
+            let on = mask.map(|m| m[t][i]).unwrap_or(true);
+            let mut u = vec![0.0; md.nu()];
+            if on {
+                // controls enter the Euclidean part affinely: solve for them component-wise
+                let mut f0 = vec![0.0; nx];
+                md.step(h, &x, &u, &mut f0);
+                for k in 0..md.nu() {
+                    let mut e = vec![0.0; md.nu()];
+                    e[k] = 1.0;
+                    let mut f1 = vec![0.0; nx];
+                    md.step(h, &x, &e, &mut f1);
+                    // the state component most affected by control k
+                    let (kk, g) = (eo..nx)
+                        .map(|r| (r, f1[r] - f0[r]))
+                        .fold(
+                            (eo, 0.0f64),
+                            |a: (usize, f64), b| if b.1.abs() > a.1.abs() { b } else { a },
+                        );
+                    if g != 0.0 {
+                        u[k] = ((des[kk - eo] - f0[kk]) / g).clamp(p.ulo[k], p.uhi[k]);
+                    }
+                }
+            }
+            let mut nxt = vec![0.0; nx];
+            md.step(h, &x, &u, &mut nxt);
+            tu[i].push(u);
+            x = nxt;
+        }
+    }
+    Trajectory {
+        h,
+        x: tx,
+        u: tu,
+        w: None,
+    }
+}

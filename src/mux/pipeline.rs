@@ -1,0 +1,470 @@
+//! Running the methods: one Ipopt solve per phase with progress and an honest status, and
+//! the default pipeline relax -> round -> schedule -> improve.
+
+use super::build::{Built, Formulation, build, initial_guess};
+use super::rounding;
+use super::switching;
+use crate::ipopt::{self, OptValue, ReturnCode};
+use crate::scenario::Ensemble;
+use crate::traj::Trajectory;
+use serde::Serialize;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// Set by the SIGINT handler; every Ipopt run stops at its next iteration.
+pub static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+/// Outcome of one solve, separate from Ipopt's code (which is kept too).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SolveStatus {
+    /// Ipopt converged to the requested tolerance.
+    Solved,
+    /// Ipopt stopped at its "acceptable" tolerance: not converged.
+    Acceptable,
+    /// Ipopt reports the problem (locally) infeasible.
+    Infeasible,
+    /// Iteration limit.
+    MaxIter,
+    /// CPU-time limit.
+    TimeLimit,
+    /// Restoration phase failed.
+    RestorationFailed,
+    /// Stopped by Ctrl-C.
+    Interrupted,
+    /// Other failure to converge.
+    NotConverged,
+    /// Setup or evaluation error.
+    Error,
+}
+
+impl SolveStatus {
+    /// From Ipopt's code.
+    pub fn from_code(c: ReturnCode) -> Self {
+        use ReturnCode::*;
+        match c {
+            SolveSucceeded => SolveStatus::Solved,
+            SolvedToAcceptableLevel => SolveStatus::Acceptable,
+            InfeasibleProblemDetected => SolveStatus::Infeasible,
+            MaximumIterationsExceeded => SolveStatus::MaxIter,
+            MaximumCpuTimeExceeded => SolveStatus::TimeLimit,
+            RestorationFailed => SolveStatus::RestorationFailed,
+            UserRequestedStop if INTERRUPTED.load(Ordering::SeqCst) => SolveStatus::Interrupted,
+            SearchDirectionBecomesTooSmall | DivergingIterates | UserRequestedStop | FeasiblePointFound => {
+                SolveStatus::NotConverged
+            }
+            _ => SolveStatus::Error,
+        }
+    }
+    /// Converged?
+    pub fn is_solved(&self) -> bool {
+        *self == SolveStatus::Solved
+    }
+    /// snake_case name.
+    pub fn name(&self) -> String {
+        serde_json::to_value(self)
+            .ok()
+            .and_then(|v| v.as_str().map(String::from))
+            .unwrap_or_default()
+    }
+}
+
+/// Statistics of one phase.
+#[derive(Debug, Clone, Serialize)]
+pub struct Phase {
+    /// Phase name (relax, round, schedule, improve-k, zstate, mpcc-eps, ...).
+    pub name: String,
+    /// Status.
+    pub status: SolveStatus,
+    /// Ipopt's return code name.
+    pub ipopt_status: String,
+    /// Ipopt iterations.
+    pub iterations: usize,
+    /// Iterations with an inertia correction (regularized KKT matrix).
+    pub regularized_iterations: usize,
+    /// Objective recomputed from the result (physical units).
+    pub objective: f64,
+    /// Wall seconds.
+    pub wall_seconds: f64,
+    /// Seconds inside our function/derivative callbacks.
+    pub callback_seconds: f64,
+    /// Variables / constraints of the NLP.
+    pub variables: usize,
+    /// Constraints.
+    pub constraints: usize,
+}
+
+/// Options for every Ipopt run.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Ipopt options (after defaults).
+    pub ipopt: Vec<(String, OptValue)>,
+    /// Ipopt's full log.
+    pub log: ipopt::LogTarget,
+    /// No progress on stderr.
+    pub quiet: bool,
+}
+
+/// Error that stops a run before a result exists.
+#[derive(Debug)]
+pub struct RunError(pub String);
+
+/// One NLP solve from a physical starting point.
+pub fn solve_phase(
+    ens: &Ensemble,
+    name: &str,
+    form: &Formulation,
+    start: &Trajectory,
+    opts: &RunOptions,
+    warm: bool,
+) -> Result<(Trajectory, Phase, Built, ipopt::Solution), RunError> {
+    let t0 = Instant::now();
+    let mut b = build(ens, form);
+    let x0 = b.nlp.to_scaled(&b.pack(ens, start));
+    let quiet = opts.quiet;
+    let pname = name.to_string();
+    let mut last = Instant::now() - std::time::Duration::from_secs(1);
+    b.nlp.on_iter = Some(Box::new(move |it: &ipopt::IterInfo| {
+        if !quiet && last.elapsed().as_secs_f64() >= 0.2 {
+            last = Instant::now();
+            eprintln!(
+                "  [{pname}] iter {:>4}{} obj {:>11.4e}  inf_pr {:>8.1e}  inf_du {:>8.1e}  mu {:>7.1e}",
+                it.iter,
+                if it.alg_mod == 1 { "r" } else { " " },
+                it.obj,
+                it.inf_pr,
+                it.inf_du,
+                it.mu
+            );
+        }
+        !INTERRUPTED.load(Ordering::SeqCst)
+    }));
+    let mut options = opts.ipopt.clone();
+    if warm {
+        for (k, v) in [
+            ("mu_init", OptValue::Num(1e-6)),
+            ("warm_start_init_point", OptValue::Str("yes".into())),
+        ] {
+            if !options.iter().any(|(kk, _)| kk == k) {
+                options.push((k.into(), v));
+            }
+        }
+        for (k, v) in [
+            ("warm_start_bound_push", 1e-9),
+            ("warm_start_mult_bound_push", 1e-9),
+            ("bound_push", 1e-9),
+        ] {
+            if !options.iter().any(|(kk, _)| kk == k) {
+                options.push((k.into(), OptValue::Num(v)));
+            }
+        }
+    }
+    let sol = ipopt::solve(&mut b.nlp, &x0, &options, &opts.log).map_err(|e| RunError(e.to_string()))?;
+    let xp = b.nlp.to_physical(&sol.x);
+    let mut traj = b.unpack(ens, &xp);
+    if let Formulation::Schedule(mask) = form {
+        // inactive controls are exactly zero (their bounds are [0, 0]); keep them so
+        for (t, row) in mask.iter().enumerate() {
+            for (i, on) in row.iter().enumerate() {
+                if !on {
+                    traj.u[i][t].iter_mut().for_each(|v| *v = 0.0);
+                }
+            }
+        }
+    }
+    let phase = Phase {
+        name: name.into(),
+        status: SolveStatus::from_code(sol.code),
+        ipopt_status: sol.code.name(),
+        iterations: sol.iterations,
+        regularized_iterations: sol.regularized_iterations,
+        objective: b.nlp.objective_physical(&xp),
+        wall_seconds: t0.elapsed().as_secs_f64(),
+        callback_seconds: sol.callback_seconds,
+        variables: b.nlp.scale.len(),
+        constraints: b.nlp.gl.len(),
+    };
+    if !opts.quiet {
+        eprintln!(
+            "  [{}] {} after {} iterations, objective {:.6e}, {:.3} s",
+            phase.name,
+            phase.status.name(),
+            phase.iterations,
+            phase.objective,
+            phase.wall_seconds
+        );
+    }
+    Ok((traj, phase, b, sol))
+}
+
+/// Euclidean adjoints xi[i][t] (physical cost units) from Ipopt's dynamics multipliers.
+pub fn adjoints_from_solution(ens: &Ensemble, b: &Built, sol: &ipopt::Solution) -> Vec<Vec<Vec<f64>>> {
+    let os = b.nlp.obj_scale;
+    ens.plants
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let s = super::build::state_scale(p);
+            (0..ens.n)
+                .map(|t| {
+                    (0..p.model.nx())
+                        .map(|k| sol.mult_g[b.dyn_row[i][t] + k] / s[k] / os)
+                        .collect()
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Result of a method.
+#[derive(Debug, Clone)]
+pub struct MethodResult {
+    /// Final trajectory.
+    pub traj: Trajectory,
+    /// Status of the final solve (worst relevant status).
+    pub status: SolveStatus,
+    /// Phases in order.
+    pub phases: Vec<Phase>,
+    /// Lower bound from the relaxation (a local bound), when computed.
+    pub lower_bound: Option<f64>,
+    /// Relaxed trajectory (with weights), when computed.
+    pub relaxed: Option<Trajectory>,
+    /// Adjoints xi from the last schedule solve, when available.
+    pub adjoints: Option<Vec<Vec<Vec<f64>>>>,
+    /// Steps changed by the improvement phase (accepted).
+    pub improved_steps: usize,
+}
+
+/// Rounding settings.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RoundOptions {
+    /// CIA limits; None: sum-up rounding.
+    pub cia: Option<rounding::CiaLimits>,
+}
+
+/// The paper's z-state NLP from `start` (or the boundary-condition guess).
+pub fn zstate(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Result<MethodResult, RunError> {
+    let guess = start.cloned().unwrap_or_else(|| initial_guess(ens, None));
+    let (traj, ph, _, _) = solve_phase(ens, "zstate", &Formulation::ZState, &guess, opts, start.is_some())?;
+    Ok(MethodResult {
+        traj,
+        status: ph.status,
+        phases: vec![ph],
+        lower_bound: None,
+        relaxed: None,
+        adjoints: None,
+        improved_steps: 0,
+    })
+}
+
+/// Scholtes homotopy on the pairwise complementarity form.
+pub fn mpcc(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Result<MethodResult, RunError> {
+    let mut cur = start.cloned().unwrap_or_else(|| initial_guess(ens, None));
+    let mut phases = vec![];
+    let mut status = SolveStatus::Solved;
+    let mut warm = start.is_some();
+    if ens.m != 1 {
+        return Err(RunError("method mpcc supports max_active = 1 only".into()));
+    }
+    for k in 0..7 {
+        let eps = 10f64.powi(-2 * k - 1);
+        let (traj, ph, _, _) = solve_phase(
+            ens,
+            &format!("mpcc-eps{eps:.0e}"),
+            &Formulation::Mpcc(eps),
+            &cur,
+            opts,
+            warm,
+        )?;
+        status = ph.status;
+        phases.push(ph);
+        if !status.is_solved() {
+            if INTERRUPTED.load(Ordering::SeqCst) {
+                cur = traj;
+                break;
+            }
+            cur = traj;
+            break;
+        }
+        cur = traj;
+        warm = true;
+    }
+    Ok(MethodResult {
+        traj: cur,
+        status,
+        phases,
+        lower_bound: None,
+        relaxed: None,
+        adjoints: None,
+        improved_steps: 0,
+    })
+}
+
+/// The relaxation alone.
+pub fn relax(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Result<MethodResult, RunError> {
+    let guess = start.cloned().unwrap_or_else(|| initial_guess(ens, None));
+    let (traj, ph, _, _) = solve_phase(ens, "relax", &Formulation::Relax, &guess, opts, false)?;
+    let lb = ph.status.is_solved().then_some(ph.objective);
+    Ok(MethodResult {
+        traj: traj.clone(),
+        status: ph.status,
+        phases: vec![ph],
+        lower_bound: lb,
+        relaxed: Some(traj),
+        adjoints: None,
+        improved_steps: 0,
+    })
+}
+
+/// A fixed-schedule solve, then switching improvements while the cost drops.
+pub fn schedule(
+    ens: &Ensemble,
+    mask: Vec<Vec<bool>>,
+    start: &Trajectory,
+    opts: &RunOptions,
+    improve: bool,
+    phases: &mut Vec<Phase>,
+) -> Result<(Trajectory, SolveStatus, Option<Vec<Vec<Vec<f64>>>>, usize), RunError> {
+    let (mut traj, ph, b, sol) = solve_phase(ens, "schedule", &Formulation::Schedule(mask.clone()), start, opts, true)?;
+    let mut status = ph.status;
+    let mut best_obj = ph.objective;
+    phases.push(ph);
+    let mut adj = status.is_solved().then(|| adjoints_from_solution(ens, &b, &sol));
+    let mut mask = mask;
+    let mut changed = 0;
+    if improve && status.is_solved() {
+        let mut round = 0;
+        let mut k_take = usize::MAX;
+        while round < 8 && !INTERRUPTED.load(Ordering::SeqCst) {
+            let Some(xi) = adj.as_ref() else { break };
+            let gains = switching::gains(ens, &traj, xi);
+            let mut cand: Vec<&switching::SwitchGain> = gains
+                .iter()
+                .filter(|g| g.gain > 1e-9 * best_obj.abs().max(1e-300))
+                .collect();
+            cand.sort_by(|a, b| b.gain.partial_cmp(&a.gain).unwrap_or(std::cmp::Ordering::Equal));
+            if cand.is_empty() {
+                break;
+            }
+            let take = cand.len().min(k_take);
+            let mut m2 = mask.clone();
+            let mut start2 = traj.clone();
+            for g in &cand[..take] {
+                let act = traj.active(g.t);
+                if act.len() >= ens.m {
+                    // swap out the weakest active plant (m = 1: the only one)
+                    if let Some(&w) = act.first() {
+                        m2[g.t][w] = false;
+                        start2.u[w][g.t].iter_mut().for_each(|v| *v = 0.0);
+                    }
+                }
+                m2[g.t][g.best] = true;
+                start2.u[g.best][g.t] = g.control.clone();
+            }
+            round += 1;
+            let (t2, ph2, b2, sol2) = solve_phase(
+                ens,
+                &format!("improve-{round}"),
+                &Formulation::Schedule(m2.clone()),
+                &start2,
+                opts,
+                true,
+            )?;
+            let ok = ph2.status.is_solved() && ph2.objective < best_obj;
+            let obj2 = ph2.objective;
+            phases.push(ph2);
+            if ok {
+                best_obj = obj2;
+                traj = t2;
+                mask = m2;
+                changed += take;
+                adj = Some(adjoints_from_solution(ens, &b2, &sol2));
+                status = SolveStatus::Solved;
+            } else {
+                if take <= 1 {
+                    break;
+                }
+                k_take = take / 2;
+            }
+        }
+    }
+    Ok((traj, status, adj, changed))
+}
+
+/// Default pipeline: relax -> round -> schedule -> improve.
+pub fn pipeline(
+    ens: &Ensemble,
+    start: Option<&Trajectory>,
+    opts: &RunOptions,
+    round: RoundOptions,
+) -> Result<MethodResult, RunError> {
+    let mut phases = vec![];
+    let guess = start.cloned().unwrap_or_else(|| initial_guess(ens, None));
+    let (relaxed, ph, _, _) = solve_phase(ens, "relax", &Formulation::Relax, &guess, opts, false)?;
+    let relax_ok = ph.status.is_solved();
+    let lb = relax_ok.then_some(ph.objective);
+    let relax_status = ph.status;
+    phases.push(ph);
+    if relax_status == SolveStatus::Interrupted {
+        return Ok(MethodResult {
+            traj: relaxed.clone(),
+            status: relax_status,
+            phases,
+            lower_bound: None,
+            relaxed: Some(relaxed),
+            adjoints: None,
+            improved_steps: 0,
+        });
+    }
+    let t0 = Instant::now();
+    let w = relaxed.w.clone().unwrap_or_default();
+    let mask = match round.cia {
+        Some(l) => rounding::cia(&w, l)
+            .ok_or_else(|| RunError("the switch/dwell limits cannot be met on this horizon".into()))?,
+        None => rounding::sum_up(&w, ens.m),
+    };
+    let dev = rounding::max_deviation(&w, &mask);
+    phases.push(Phase {
+        name: if round.cia.is_some() {
+            "round-cia".into()
+        } else {
+            "round-sur".into()
+        },
+        status: SolveStatus::Solved,
+        ipopt_status: String::new(),
+        iterations: 0,
+        regularized_iterations: 0,
+        objective: dev,
+        wall_seconds: t0.elapsed().as_secs_f64(),
+        callback_seconds: 0.0,
+        variables: 0,
+        constraints: 0,
+    });
+    // start the schedule solve from the relaxed trajectory with inactive controls zeroed
+    let mut start2 = relaxed.clone();
+    start2.w = None;
+    for (t, row) in mask.iter().enumerate() {
+        for (i, on) in row.iter().enumerate() {
+            if !on {
+                start2.u[i][t].iter_mut().for_each(|v| *v = 0.0);
+            } else if let Some(wv) = relaxed.w.as_ref() {
+                // on an active step the plant gets the relaxed effect w v: start from v
+                let wi = wv[i][t].max(1e-3);
+                let p = &ens.plants[i];
+                for (k, v) in start2.u[i][t].iter_mut().enumerate() {
+                    *v = (*v / wi).clamp(p.ulo[k], p.uhi[k]);
+                }
+            }
+        }
+    }
+    let (traj, status, adj, changed) = schedule(ens, mask, &start2, opts, true, &mut phases)?;
+    Ok(MethodResult {
+        traj,
+        status,
+        phases,
+        lower_bound: lb,
+        relaxed: Some(relaxed),
+        adjoints: adj,
+        improved_steps: changed,
+    })
+}

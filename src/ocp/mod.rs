@@ -1,0 +1,555 @@
+//! The NLP as Ipopt sees it, assembled from small per-step *elements* (a dynamics step of one
+//! plant, one step of the z-state, a running cost, a terminal group condition, ...). Each
+//! element reads a handful of variables; its values come from generic code evaluated with
+//! f64, its Jacobian with forward-mode duals (one pass per local variable), its Hessian with
+//! hyper-duals (one pass per pair of variables that enter nonlinearly). Variables are
+//! ordered by time step, so the KKT matrix is banded.
+//!
+//! Scaling: every variable has a scale s (Ipopt sees x/s); elements receive physical values.
+//! Rows are multiplied by a per-row factor (dynamics rows by 1/s of the state they define);
+//! the objective by `obj_scale`.
+
+use crate::ipopt;
+use crate::plant::{Model, Scalar};
+use num_dual::{Dual64, HyperDual64};
+use std::collections::HashMap;
+
+/// Largest number of variables one element may read.
+pub const MAXV: usize = 64;
+/// Largest number of rows of one element.
+pub const MAXR: usize = 16;
+
+/// How a plant's control block maps to the control u the dynamics see.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CtrlMap {
+    /// The block is u.
+    Direct,
+    /// The block is (v, w) and u = w v (partial outer convexification).
+    Relaxed,
+}
+
+/// What an element computes.
+#[derive(Debug, Clone)]
+pub enum Kind {
+    /// Local vars [x_t, ctrl, x_{t+1}]: rows x_{t+1} - f(x_t, u).
+    Dynamics {
+        /// Plant index.
+        plant: usize,
+        /// Control map.
+        ctrl: CtrlMap,
+    },
+    /// Local vars [ctrl]: objective term (w *) sum_k r_k u_k^2 / 2.
+    Cost {
+        /// Control weights r_k.
+        weights: Vec<f64>,
+        /// Control map.
+        ctrl: CtrlMap,
+    },
+    /// Local vars [group coords of x_N]: rows log(g_f^{-1} g_N).
+    TerminalGroup {
+        /// Plant index.
+        plant: usize,
+        /// Target group coordinates.
+        target: Vec<f64>,
+    },
+    /// Local vars [z_t (2), u_1, ..., u_M, z_{t+1} (2)]: rows z_{t+1} - z_t - z^m(U/u_max).
+    ZState {
+        /// Control sizes per plant.
+        nus: Vec<usize>,
+        /// Control scales (bounds) per plant, concatenated.
+        umax: Vec<f64>,
+        /// m of the m-of-M constraint.
+        m: usize,
+    },
+    /// Local vars [w_1..w_M]: one row sum w.
+    SumW,
+    /// Local vars [u_i, u_j]: one row |u_i/u_max|^2 |u_j/u_max|^2.
+    Pair {
+        /// Size of u_i.
+        ni: usize,
+        /// Bounds of u_i then u_j.
+        umax: Vec<f64>,
+    },
+}
+
+/// One element: its kind, the global variables it reads, the rows it fills.
+#[derive(Debug, Clone)]
+pub struct Element {
+    /// What it computes.
+    pub kind: Kind,
+    /// Global variable indices (local order).
+    pub vars: Vec<usize>,
+    /// First row (ignored for objective elements).
+    pub row0: usize,
+    /// Number of rows (0 for objective elements).
+    pub nrows: usize,
+    /// Factor applied to each row.
+    pub row_scale: Vec<f64>,
+    /// Local indices that enter nonlinearly.
+    hvars: Vec<usize>,
+    /// Jacobian value slot per (row, local var).
+    jac_slot: Vec<usize>,
+    /// Hessian value slot per pair (a <= b) of hvars.
+    hess_slot: Vec<usize>,
+}
+
+/// The z map of the paper (eq. constraintEq, m-of-M form of the remark) on scaled controls.
+pub fn z_map<T: Scalar>(u: &[T], nus: &[usize], m: usize) -> [T; 2] {
+    let mm = nus.len();
+    let mut sq = [T::zero(); MAXV];
+    let mut sm = [T::zero(); MAXV];
+    let mut off = 0;
+    for i in 0..mm {
+        for k in 0..nus[i] {
+            sq[i] += u[off + k] * u[off + k];
+            sm[i] += u[off + k];
+        }
+        off += nus[i];
+    }
+    let mut z = [T::zero(), T::zero()];
+    // sum over (m+1)-subsets
+    let mut idx: Vec<usize> = (0..=m).collect();
+    if m + 1 > mm {
+        return z;
+    }
+    loop {
+        let mut p = T::one();
+        let mut q = T::one();
+        for &i in &idx {
+            p *= sq[i];
+            q *= sm[i];
+        }
+        z[0] += p + q;
+        z[1] += p - q;
+        // next combination
+        let mut k = m as isize;
+        while k >= 0 && idx[k as usize] == mm - (m + 1) + k as usize {
+            k -= 1;
+        }
+        if k < 0 {
+            break;
+        }
+        idx[k as usize] += 1;
+        for j in (k as usize + 1)..=m {
+            idx[j] = idx[j - 1] + 1;
+        }
+    }
+    z
+}
+
+impl Kind {
+    fn eval<T: Scalar>(&self, models: &[Model], h: f64, y: &[T], out: &mut [T]) {
+        match self {
+            Kind::Dynamics { plant, ctrl } => {
+                let md = &models[*plant];
+                let (nx, nu) = (md.nx(), md.nu());
+                let mut u = [T::zero(); MAXR];
+                match ctrl {
+                    CtrlMap::Direct => u[..nu].copy_from_slice(&y[nx..nx + nu]),
+                    CtrlMap::Relaxed => {
+                        let w = y[nx + nu];
+                        for k in 0..nu {
+                            u[k] = w * y[nx + k];
+                        }
+                    }
+                }
+                let nc = nu + (*ctrl == CtrlMap::Relaxed) as usize;
+                let mut f = [T::zero(); MAXR];
+                md.step(h, &y[..nx], &u[..nu], &mut f[..nx]);
+                for k in 0..nx {
+                    out[k] = y[nx + nc + k] - f[k];
+                }
+            }
+            Kind::Cost { weights, ctrl } => {
+                let nu = weights.len();
+                let mut l = T::zero();
+                for k in 0..nu {
+                    l += y[k] * y[k] * (0.5 * weights[k]);
+                }
+                out[0] = match ctrl {
+                    CtrlMap::Direct => l,
+                    CtrlMap::Relaxed => l * y[nu],
+                };
+            }
+            Kind::TerminalGroup { plant, target } => models[*plant].group_error(y, target, out),
+            Kind::ZState { nus, umax, m } => {
+                let nu: usize = nus.iter().sum();
+                let mut us = [T::zero(); MAXV];
+                for k in 0..nu {
+                    us[k] = y[2 + k] / umax[k];
+                }
+                let z = z_map(&us[..nu], nus, *m);
+                out[0] = y[2 + nu] - y[0] - z[0];
+                out[1] = y[3 + nu] - y[1] - z[1];
+            }
+            Kind::SumW => {
+                let mut s = T::zero();
+                for v in y {
+                    s += *v;
+                }
+                out[0] = s;
+            }
+            Kind::Pair { ni, umax } => {
+                let mut a = T::zero();
+                let mut b = T::zero();
+                for k in 0..umax.len() {
+                    let v = y[k] / umax[k];
+                    if k < *ni {
+                        a += v * v;
+                    } else {
+                        b += v * v;
+                    }
+                }
+                out[0] = a * b;
+            }
+        }
+    }
+
+    /// Local indices that enter nonlinearly.
+    fn nonlinear_vars(&self, models: &[Model], nvars: usize) -> Vec<usize> {
+        match self {
+            Kind::Dynamics { plant, ctrl } => {
+                let md = &models[*plant];
+                let nx = md.nx();
+                let mut v: Vec<usize> = (0..nx).filter(|&k| !md.linear_state(k)).collect();
+                if *ctrl == CtrlMap::Relaxed {
+                    v.extend(nx..nx + md.nu() + 1);
+                }
+                v
+            }
+            Kind::SumW => vec![],
+            Kind::ZState { nus, .. } => (2..2 + nus.iter().sum::<usize>()).collect(),
+            _ => (0..nvars).collect(),
+        }
+    }
+    fn is_objective(&self) -> bool {
+        matches!(self, Kind::Cost { .. })
+    }
+}
+
+/// An NLP assembled from elements.
+pub struct ElementNlp {
+    /// Plant models (indexed by `Kind::*::plant`).
+    pub models: Vec<Model>,
+    /// Step length h.
+    pub h: f64,
+    /// Variable scales.
+    pub scale: Vec<f64>,
+    /// Physical lower bounds.
+    pub xl: Vec<f64>,
+    /// Physical upper bounds.
+    pub xu: Vec<f64>,
+    /// Constraint bounds (in scaled rows).
+    pub gl: Vec<f64>,
+    /// Constraint upper bounds.
+    pub gu: Vec<f64>,
+    /// Elements.
+    pub elements: Vec<Element>,
+    /// Objective factor.
+    pub obj_scale: f64,
+    jac_rows: Vec<usize>,
+    jac_cols: Vec<usize>,
+    hess_rows: Vec<usize>,
+    hess_cols: Vec<usize>,
+    /// Called once per iteration with Ipopt's info; return false to stop.
+    pub on_iter: Option<Box<dyn FnMut(&ipopt::IterInfo) -> bool>>,
+}
+
+/// Builder for [`ElementNlp`].
+pub struct Builder {
+    models: Vec<Model>,
+    h: f64,
+    scale: Vec<f64>,
+    xl: Vec<f64>,
+    xu: Vec<f64>,
+    gl: Vec<f64>,
+    gu: Vec<f64>,
+    elements: Vec<(Kind, Vec<usize>, usize, usize, Vec<f64>)>,
+}
+
+impl Builder {
+    /// Start an empty NLP.
+    pub fn new(models: Vec<Model>, h: f64) -> Self {
+        Builder {
+            models,
+            h,
+            scale: vec![],
+            xl: vec![],
+            xu: vec![],
+            gl: vec![],
+            gu: vec![],
+            elements: vec![],
+        }
+    }
+    /// Add `k` variables with scales and (physical) bounds; returns the first index.
+    pub fn vars(&mut self, scale: &[f64], lo: &[f64], hi: &[f64]) -> usize {
+        let i0 = self.scale.len();
+        self.scale.extend_from_slice(scale);
+        self.xl.extend_from_slice(lo);
+        self.xu.extend_from_slice(hi);
+        i0
+    }
+    /// Number of variables so far.
+    pub fn n(&self) -> usize {
+        self.scale.len()
+    }
+    /// Change the bounds of variable `i`.
+    pub fn set_bounds(&mut self, i: usize, lo: f64, hi: f64) {
+        self.xl[i] = lo;
+        self.xu[i] = hi;
+    }
+    /// Add a constraint element with rows bounded by [lo, hi] (after row scaling).
+    pub fn constraint(&mut self, kind: Kind, vars: Vec<usize>, row_scale: Vec<f64>, lo: &[f64], hi: &[f64]) -> usize {
+        let r0 = self.gl.len();
+        let nr = row_scale.len();
+        self.gl.extend_from_slice(lo);
+        self.gu.extend_from_slice(hi);
+        self.elements.push((kind, vars, r0, nr, row_scale));
+        r0
+    }
+    /// Add an objective element.
+    pub fn objective(&mut self, kind: Kind, vars: Vec<usize>) {
+        self.elements.push((kind, vars, 0, 0, vec![]));
+    }
+    /// Finish: compute sparsity structures.
+    pub fn build(self, obj_scale: f64) -> ElementNlp {
+        let mut jmap: HashMap<(usize, usize), usize> = HashMap::new();
+        let mut hmap: HashMap<(usize, usize), usize> = HashMap::new();
+        let (mut jr, mut jc, mut hr, mut hc) = (vec![], vec![], vec![], vec![]);
+        let mut elements = Vec::with_capacity(self.elements.len());
+        for (kind, vars, row0, nrows, row_scale) in self.elements {
+            assert!(vars.len() <= MAXV && nrows <= MAXR, "element too large");
+            let hvars = kind.nonlinear_vars(&self.models, vars.len());
+            let mut jac_slot = vec![];
+            for r in 0..nrows {
+                for &v in &vars {
+                    let key = (row0 + r, v);
+                    let next = jr.len();
+                    let slot = *jmap.entry(key).or_insert_with(|| {
+                        jr.push(key.0);
+                        jc.push(key.1);
+                        next
+                    });
+                    jac_slot.push(slot);
+                }
+            }
+            let mut hess_slot = vec![];
+            for (ia, &a) in hvars.iter().enumerate() {
+                for &b in &hvars[ia..] {
+                    let (ga, gb) = (vars[a], vars[b]);
+                    let key = (ga.max(gb), ga.min(gb));
+                    let next = hr.len();
+                    let slot = *hmap.entry(key).or_insert_with(|| {
+                        hr.push(key.0);
+                        hc.push(key.1);
+                        next
+                    });
+                    hess_slot.push(slot);
+                }
+            }
+            elements.push(Element {
+                kind,
+                vars,
+                row0,
+                nrows,
+                row_scale,
+                hvars,
+                jac_slot,
+                hess_slot,
+            });
+        }
+        ElementNlp {
+            models: self.models,
+            h: self.h,
+            scale: self.scale,
+            xl: self.xl,
+            xu: self.xu,
+            gl: self.gl,
+            gu: self.gu,
+            elements,
+            obj_scale,
+            jac_rows: jr,
+            jac_cols: jc,
+            hess_rows: hr,
+            hess_cols: hc,
+            on_iter: None,
+        }
+    }
+}
+
+impl ElementNlp {
+    /// Scaled vector from physical values.
+    pub fn to_scaled(&self, x: &[f64]) -> Vec<f64> {
+        x.iter().zip(&self.scale).map(|(a, s)| a / s).collect()
+    }
+    /// Physical vector from scaled values.
+    pub fn to_physical(&self, x: &[f64]) -> Vec<f64> {
+        x.iter().zip(&self.scale).map(|(a, s)| a * s).collect()
+    }
+    fn local(&self, e: &Element, x: &[f64], y: &mut [f64]) {
+        for (k, &v) in e.vars.iter().enumerate() {
+            y[k] = x[v] * self.scale[v];
+        }
+    }
+    /// Physical objective (unscaled) at physical point x.
+    pub fn objective_physical(&self, xp: &[f64]) -> f64 {
+        let mut s = 0.0;
+        let mut out = [0.0; MAXR];
+        for e in self.elements.iter().filter(|e| e.kind.is_objective()) {
+            let y: Vec<f64> = e.vars.iter().map(|&v| xp[v]).collect();
+            e.kind.eval(&self.models, self.h, &y, &mut out);
+            s += out[0];
+        }
+        s
+    }
+    /// Unscaled-row constraint residuals (element rows before row scaling) at a physical point.
+    pub fn element_values_physical(&self, e: &Element, xp: &[f64]) -> Vec<f64> {
+        let y: Vec<f64> = e.vars.iter().map(|&v| xp[v]).collect();
+        let mut out = [0.0; MAXR];
+        e.kind.eval(&self.models, self.h, &y, &mut out);
+        out[..e.nrows.max(1)].to_vec()
+    }
+    /// Jacobian in triplets (rows, cols) and gradient, at scaled x.
+    pub fn jac_triplets(&self) -> (&[usize], &[usize]) {
+        (&self.jac_rows, &self.jac_cols)
+    }
+}
+
+impl ipopt::Nlp for ElementNlp {
+    fn n(&self) -> usize {
+        self.scale.len()
+    }
+    fn m(&self) -> usize {
+        self.gl.len()
+    }
+    fn var_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        let f = |b: &[f64]| {
+            b.iter()
+                .zip(&self.scale)
+                .map(|(v, s)| if v.is_finite() { v / s } else { v.signum() * 1e20 })
+                .collect()
+        };
+        (f(&self.xl), f(&self.xu))
+    }
+    fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        let f = |b: &[f64]| {
+            b.iter()
+                .map(|v| if v.is_finite() { *v } else { v.signum() * 1e20 })
+                .collect()
+        };
+        (f(&self.gl), f(&self.gu))
+    }
+    fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
+        (self.jac_rows.clone(), self.jac_cols.clone())
+    }
+    fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
+        (self.hess_rows.clone(), self.hess_cols.clone())
+    }
+    fn f(&mut self, x: &[f64]) -> f64 {
+        let mut s = 0.0;
+        let mut y = [0.0; MAXV];
+        let mut out = [0.0; MAXR];
+        for e in self.elements.iter().filter(|e| e.kind.is_objective()) {
+            self.local(e, x, &mut y);
+            e.kind.eval(&self.models, self.h, &y[..e.vars.len()], &mut out);
+            s += out[0];
+        }
+        s * self.obj_scale
+    }
+    fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
+        g.iter_mut().for_each(|v| *v = 0.0);
+        let mut y = [0.0; MAXV];
+        for e in self.elements.iter().filter(|e| e.kind.is_objective()) {
+            self.local(e, x, &mut y);
+            let nv = e.vars.len();
+            for k in 0..nv {
+                let mut yd = [Dual64::from_re(0.0); MAXV];
+                for j in 0..nv {
+                    yd[j] = Dual64::from_re(y[j]);
+                }
+                yd[k].eps = self.scale[e.vars[k]];
+                let mut out = [Dual64::from_re(0.0); MAXR];
+                e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
+                g[e.vars[k]] += out[0].eps * self.obj_scale;
+            }
+        }
+    }
+    fn g(&mut self, x: &[f64], g: &mut [f64]) {
+        let mut y = [0.0; MAXV];
+        let mut out = [0.0; MAXR];
+        for e in self.elements.iter().filter(|e| !e.kind.is_objective()) {
+            self.local(e, x, &mut y);
+            e.kind.eval(&self.models, self.h, &y[..e.vars.len()], &mut out);
+            for r in 0..e.nrows {
+                g[e.row0 + r] = out[r] * e.row_scale[r];
+            }
+        }
+    }
+    fn jac_values(&mut self, x: &[f64], v: &mut [f64]) {
+        v.iter_mut().for_each(|a| *a = 0.0);
+        let mut y = [0.0; MAXV];
+        for e in self.elements.iter().filter(|e| !e.kind.is_objective()) {
+            self.local(e, x, &mut y);
+            let nv = e.vars.len();
+            let mut yd = [Dual64::from_re(0.0); MAXV];
+            for j in 0..nv {
+                yd[j] = Dual64::from_re(y[j]);
+            }
+            for k in 0..nv {
+                yd[k].eps = self.scale[e.vars[k]];
+                let mut out = [Dual64::from_re(0.0); MAXR];
+                e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
+                yd[k].eps = 0.0;
+                for r in 0..e.nrows {
+                    v[e.jac_slot[r * nv + k]] += out[r].eps * e.row_scale[r];
+                }
+            }
+        }
+    }
+    fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
+        v.iter_mut().for_each(|a| *a = 0.0);
+        let mut y = [0.0; MAXV];
+        for e in &self.elements {
+            if e.hvars.is_empty() {
+                continue;
+            }
+            let weights: Vec<f64> = if e.kind.is_objective() {
+                vec![sigma * self.obj_scale]
+            } else {
+                (0..e.nrows).map(|r| lambda[e.row0 + r] * e.row_scale[r]).collect()
+            };
+            if weights.iter().all(|w| *w == 0.0) {
+                continue;
+            }
+            self.local(e, x, &mut y);
+            let nv = e.vars.len();
+            let mut yd = [HyperDual64::from_re(0.0); MAXV];
+            for j in 0..nv {
+                yd[j] = HyperDual64::from_re(y[j]);
+            }
+            let mut slot = 0;
+            for (ia, &a) in e.hvars.iter().enumerate() {
+                for &b in &e.hvars[ia..] {
+                    yd[a].eps1 = self.scale[e.vars[a]];
+                    yd[b].eps2 = self.scale[e.vars[b]];
+                    let mut out = [HyperDual64::from_re(0.0); MAXR];
+                    e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
+                    yd[a].eps1 = 0.0;
+                    yd[b].eps2 = 0.0;
+                    let mut s = 0.0;
+                    for (r, w) in weights.iter().enumerate() {
+                        s += w * out[r].eps1eps2;
+                    }
+                    v[e.hess_slot[slot]] += s;
+                    slot += 1;
+                }
+            }
+        }
+    }
+    fn intermediate(&mut self, info: &ipopt::IterInfo) -> bool {
+        match self.on_iter.as_mut() {
+            Some(f) => f(info),
+            None => true,
+        }
+    }
+}

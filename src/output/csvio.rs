@@ -1,0 +1,249 @@
+//! The trajectory CSV: `step,time,active`, then per plant `<plant>.<component>` (rotation as
+//! R11,R12,R21,R22; Euclidean states; controls, empty at t = N), optional `<plant>.w` for
+//! relaxed results, then `z1,z2` (the paper's auxiliary state, cumulative z(U_t)).
+//! Floats are written in their shortest exact (round-trip) form.
+
+use crate::scenario::{Ensemble, InputError};
+use crate::traj::Trajectory;
+use std::path::Path;
+
+/// CSV column names of one plant.
+pub fn plant_columns(p: &crate::scenario::Plant, with_w: bool) -> Vec<String> {
+    let info = p.model.info();
+    let mut c: Vec<String> = ["R11", "R12", "R21", "R22"]
+        .iter()
+        .map(|s| format!("{}.{s}", p.name))
+        .collect();
+    for s in info.group_extra.iter().chain(info.euclid).chain(info.controls) {
+        c.push(format!("{}.{s}", p.name));
+    }
+    if with_w {
+        c.push(format!("{}.w", p.name));
+    }
+    c
+}
+
+/// Render the CSV text.
+pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
+    let mut out = String::new();
+    let with_w = traj.w.is_some();
+    let mut head = vec!["step".to_string(), "time".into(), "active".into()];
+    for p in &ens.plants {
+        head.extend(plant_columns(p, with_w));
+    }
+    head.push("z1".into());
+    head.push("z2".into());
+    out.push_str(&head.join(","));
+    out.push('\n');
+    let nn = traj.n();
+    let mut z = [0.0f64, 0.0];
+    let nus: Vec<usize> = ens.plants.iter().map(|p| p.model.nu()).collect();
+    for t in 0..=nn {
+        let mut row: Vec<String> = vec![t.to_string(), fmt(t as f64 * ens.h)];
+        row.push(if t < nn {
+            traj.active(t)
+                .iter()
+                .map(|&i| ens.plants[i].name.as_str())
+                .collect::<Vec<_>>()
+                .join("+")
+        } else {
+            String::new()
+        });
+        for (i, p) in ens.plants.iter().enumerate() {
+            let x = &traj.x[i][t];
+            let (c, s) = (x[0], x[1]);
+            row.extend([fmt(c), fmt(-s), fmt(s), fmt(c)]);
+            for v in &x[2..] {
+                row.push(fmt(*v));
+            }
+            for k in 0..p.model.nu() {
+                row.push(if t < nn { fmt(traj.u[i][t][k]) } else { String::new() });
+            }
+            if let Some(w) = &traj.w {
+                row.push(if t < nn { fmt(w[i][t]) } else { String::new() });
+            }
+        }
+        row.push(fmt(z[0]));
+        row.push(fmt(z[1]));
+        if t < nn {
+            let us: Vec<f64> = (0..ens.plants.len())
+                .flat_map(|i| traj.u[i][t].iter().copied())
+                .collect();
+            let dz = crate::ocp::z_map(&us, &nus, ens.m);
+            z[0] += dz[0];
+            z[1] += dz[1];
+        }
+        out.push_str(&row.join(","));
+        out.push('\n');
+    }
+    out
+}
+
+/// Shortest round-trip form (Rust's Display for f64 is exact and shortest).
+pub fn fmt(v: f64) -> String {
+    if v == 0.0 { "0".into() } else { format!("{v}") }
+}
+
+/// What reading found besides the trajectory.
+#[derive(Debug, Clone, Default)]
+pub struct CsvExtras {
+    /// max over rows and plants of |R^T R - I| and of the SO(2) structure (R12 + R21, R22 - R11).
+    pub matrix_drift: f64,
+    /// Steps whose `active` column disagrees with the controls.
+    pub active_mismatch: Vec<usize>,
+}
+
+/// Read a trajectory CSV and check it against the scenario.
+pub fn read(path: &Path, ens: &Ensemble) -> Result<(Trajectory, CsvExtras), InputError> {
+    let e = |m: String| InputError(format!("{}: {m}", path.display()));
+    let text = std::fs::read_to_string(path).map_err(|x| e(format!("cannot read trajectory: {x}")))?;
+    let mut rdr = csv::ReaderBuilder::new()
+        .has_headers(true)
+        .flexible(true)
+        .from_reader(text.as_bytes());
+    let headers: Vec<String> = rdr
+        .headers()
+        .map_err(|x| e(format!("bad CSV header: {x}")))?
+        .iter()
+        .map(|s| s.trim().to_string())
+        .collect();
+    let find = |name: &str| headers.iter().position(|h| h == name);
+    let with_w = ens.plants.iter().any(|p| find(&format!("{}.w", p.name)).is_some());
+    let mut expected = vec!["step".to_string(), "time".into(), "active".into()];
+    for p in &ens.plants {
+        expected.extend(plant_columns(p, with_w));
+    }
+    expected.push("z1".into());
+    expected.push("z2".into());
+    let missing: Vec<&String> = expected.iter().filter(|c| find(c).is_none()).collect();
+    if !missing.is_empty() {
+        return Err(e(format!(
+            "missing column(s) {}; the scenario {} expects: {}",
+            missing.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", "),
+            ens.path.display(),
+            expected.join(",")
+        )));
+    }
+    let extra: Vec<&String> = headers.iter().filter(|h| !expected.contains(h)).collect();
+    if !extra.is_empty() {
+        return Err(e(format!(
+            "unexpected column(s) {} (not in scenario {}); valid columns: {}",
+            extra.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", "),
+            ens.path.display(),
+            expected.join(",")
+        )));
+    }
+    let mut dups = headers.clone();
+    dups.sort();
+    if let Some(w) = dups.windows(2).find(|w| w[0] == w[1]) {
+        return Err(e(format!("column `{}` appears twice", w[0])));
+    }
+    let nn = ens.n;
+    let mm = ens.plants.len();
+    let mut tx = vec![vec![]; mm];
+    let mut tu = vec![vec![]; mm];
+    let mut tw = vec![vec![]; mm];
+    let mut ex = CsvExtras::default();
+    let mut rows = 0usize;
+    for (r, rec) in rdr.records().enumerate() {
+        let line = r + 2;
+        let rec = rec.map_err(|x| e(format!("line {line}: {x}")))?;
+        if rec.len() != headers.len() {
+            return Err(e(format!(
+                "line {line}: {} fields, the header has {}",
+                rec.len(),
+                headers.len()
+            )));
+        }
+        if r > nn {
+            return Err(e(format!(
+                "line {line}: more rows than steps: the scenario has N = {nn}, so {} rows (t = 0..N)",
+                nn + 1
+            )));
+        }
+        let t = r;
+        let get = |col: &str, opt: bool| -> Result<Option<f64>, InputError> {
+            let j = find(col).expect("checked above");
+            let s = rec[j].trim();
+            if s.is_empty() {
+                if opt {
+                    return Ok(None);
+                }
+                return Err(e(format!("line {line}, column `{col}`: empty; a number is needed")));
+            }
+            let v: f64 = s
+                .parse()
+                .map_err(|_| e(format!("line {line}, column `{col}`: {s:?} is not a number")))?;
+            if !v.is_finite() {
+                return Err(e(format!("line {line}, column `{col}`: {s} is not finite")));
+            }
+            Ok(Some(v))
+        };
+        let step = get("step", false)?.unwrap_or(-1.0);
+        if step != t as f64 {
+            return Err(e(format!(
+                "line {line}, column `step`: {step} where {t} was expected (rows are t = 0..N in order)"
+            )));
+        }
+        let act_txt = rec[find("active").expect("checked")].trim().to_string();
+        for (i, p) in ens.plants.iter().enumerate() {
+            let c = |s: &str| format!("{}.{s}", p.name);
+            let r11 = get(&c("R11"), false)?.unwrap_or(0.0);
+            let r12 = get(&c("R12"), false)?.unwrap_or(0.0);
+            let r21 = get(&c("R21"), false)?.unwrap_or(0.0);
+            let r22 = get(&c("R22"), false)?.unwrap_or(0.0);
+            let ortho = [
+                r11 * r11 + r21 * r21 - 1.0,
+                r12 * r12 + r22 * r22 - 1.0,
+                r11 * r12 + r21 * r22,
+                r12 + r21,
+                r22 - r11,
+            ];
+            ex.matrix_drift = ortho.iter().fold(ex.matrix_drift, |a, b| a.max(b.abs()));
+            let mut x = vec![r11, r21];
+            let info = p.model.info();
+            for s in info.group_extra.iter().chain(info.euclid) {
+                x.push(get(&c(s), false)?.unwrap_or(0.0));
+            }
+            tx[i].push(x);
+            if t < nn {
+                let mut u = vec![];
+                for s in info.controls {
+                    u.push(get(&c(s), false)?.unwrap_or(0.0));
+                }
+                tu[i].push(u);
+                if with_w {
+                    tw[i].push(get(&c("w"), false)?.unwrap_or(0.0));
+                }
+            }
+        }
+        if t < nn {
+            let mut names: Vec<String> = act_txt.split('+').filter(|s| !s.is_empty()).map(String::from).collect();
+            names.sort();
+            let mut actual: Vec<String> = (0..mm)
+                .filter(|&i| tu[i][t].iter().any(|v| *v != 0.0))
+                .map(|i| ens.plants[i].name.clone())
+                .collect();
+            actual.sort();
+            if names != actual {
+                ex.active_mismatch.push(t);
+            }
+        }
+        rows += 1;
+    }
+    if rows != nn + 1 {
+        return Err(e(format!(
+            "{rows} data rows; the scenario has N = {nn} steps, so {} rows (t = 0..N) are needed",
+            nn + 1
+        )));
+    }
+    Ok((
+        Trajectory {
+            h: ens.h,
+            x: tx,
+            u: tu,
+            w: with_w.then_some(tw),
+        },
+        ex,
+    ))
+}

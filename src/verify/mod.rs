@@ -1,0 +1,4 @@
+//! Verification of a trajectory against its scenario: primal checks and first-order
+//! optimality certificates.
+
+pub mod primal;
