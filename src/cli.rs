@@ -96,9 +96,18 @@ pub struct VerifyArgs {
     /// JSON on stdout.
     #[arg(long)]
     pub json: bool,
-    /// Primal feasibility tolerance.
+    /// Primal feasibility tolerance (absolute).
     #[arg(long, default_value_t = 1e-7)]
     pub tol: f64,
+    /// Certificate tolerance (relative residual).
+    #[arg(long, default_value_t = 1e-4)]
+    pub cert_tol: f64,
+    /// Certificate the verdict is judged on: A (Theorem 1, normal) or C (schedule-conditioned).
+    #[arg(long, default_value = "C")]
+    pub certificate: String,
+    /// Write the reconstructed multipliers and switching gains per step to this CSV.
+    #[arg(long)]
+    pub adjoints: Option<PathBuf>,
 }
 
 /// Exit: bad input.
@@ -281,7 +290,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             let mask = st.schedule();
             let start = warm.clone().unwrap_or_else(|| initial_guess(&ens, Some(&mask)));
             let mut phases = vec![];
-            pipeline::schedule(&ens, mask, &start, &opts, false, &mut phases).map(|(traj, status, adj, _)| {
+            pipeline::schedule(&ens, mask, &start, &opts, false, None, &mut phases).map(|(traj, status, adj, _)| {
                 MethodResult {
                     traj,
                     status,
@@ -306,7 +315,8 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         }
     };
     let interrupted = res.status == SolveStatus::Interrupted || INTERRUPTED.load(Ordering::SeqCst);
-    let primal = verify::primal::check(&ens, &res.traj, 1e-7);
+    let report = verify::verify(&ens, &res.traj, verify::VerifyOptions::default(), 0.0);
+    let primal = report.primal.clone();
     let st = stem(&a.scenario);
     let csv_path = a.out_dir.join(format!("{st}.csv"));
     let json_path = a.out_dir.join(format!("{st}.json"));
@@ -347,6 +357,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         "trajectory": csv_path.display().to_string(),
         "phases": res.phases,
         "primal": primal,
+        "verify": report,
         "version": env!("CARGO_PKG_VERSION"),
     });
     let write = |p: &Path, s: &str| {
@@ -376,6 +387,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     meta["scenario_toml"] = json!(std::fs::read_to_string(&a.scenario).unwrap_or_default());
     write(&json_path, &serde_json::to_string_pretty(&meta).unwrap_or_default())?;
     if !a.quiet {
+        eprint!("{}", report.text());
         eprintln!(
             "mux-ocp: {} status {}, objective {:.6e}{}, multiplex_violation {:.1e}, max dynamics residual {:.1e}, {} switches, {:.2} s",
             ens.name,
@@ -427,22 +439,46 @@ fn scenario_for(traj: &Path, given: Option<&PathBuf>) -> Result<Ensemble, InputE
 }
 
 fn verify_cmd(a: VerifyArgs) -> Result<u8, InputError> {
+    let which = match a.certificate.to_ascii_uppercase().as_str() {
+        "A" => 'A',
+        "C" => 'C',
+        other => {
+            return Err(input(format!(
+                "--certificate {other:?}: valid are A and C (B proves nothing)"
+            )));
+        }
+    };
+    for (k, v) in [("--tol", a.tol), ("--cert-tol", a.cert_tol)] {
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(input(format!("{k} must be a positive number, got {v}")));
+        }
+    }
     let ens = scenario_for(&a.trajectory, a.scenario.as_ref())?;
     let (traj, extras) = csvio::read(&a.trajectory, &ens)?;
-    let mut primal = verify::primal::check(&ens, &traj, a.tol);
-    primal.group_drift = primal.group_drift.max(extras.matrix_drift);
-    primal.feasible &= primal.group_drift <= a.tol.max(1e-9);
-    let pass = primal.feasible && primal.multiplexed;
-    let out = json!({
-        "trajectory": a.trajectory.display().to_string(),
-        "scenario": ens.name,
-        "verdict": if pass { "pass" } else { "fail" },
-        "primal": primal,
-        "active_column_mismatch_steps": extras.active_mismatch,
-    });
-    eprintln!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
-    if a.json {
-        println!("{}", serde_json::to_string(&out).unwrap_or_default());
+    let opts = verify::VerifyOptions {
+        tol: a.tol,
+        cert_tol: a.cert_tol,
+        certificate: which,
+    };
+    let rep = verify::verify(&ens, &traj, opts, extras.matrix_drift);
+    eprint!("{}: {}", a.trajectory.display(), rep.text());
+    if !extras.active_mismatch.is_empty() {
+        eprintln!(
+            "note: the `active` column disagrees with the controls at {} step(s), first at step {}",
+            extras.active_mismatch.len(),
+            extras.active_mismatch[0]
+        );
     }
-    Ok(if pass { 0 } else { 1 })
+    if let Some(p) = &a.adjoints {
+        output::write_atomic(p, rep.adjoints_csv(&ens).as_bytes())
+            .map_err(|e| input(format!("{}: cannot write: {e}", p.display())))?;
+    }
+    if a.json {
+        let mut v = serde_json::to_value(&rep).unwrap_or(Value::Null);
+        v["trajectory"] = json!(a.trajectory.display().to_string());
+        v["scenario"] = json!(ens.name);
+        v["active_column_mismatch_steps"] = json!(extras.active_mismatch);
+        println!("{}", serde_json::to_string(&v).unwrap_or_default());
+    }
+    Ok(if rep.verdict == "pass" { 0 } else { 1 })
 }

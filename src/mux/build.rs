@@ -434,3 +434,175 @@ pub fn initial_guess(ens: &Ensemble, mask: Option<&[Vec<bool>]>) -> Trajectory {
         w: None,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! Every derivative of every formulation against central finite differences, on both models.
+    use super::*;
+    use crate::ipopt::Nlp;
+    use std::path::Path;
+
+    fn scen(name: &str) -> Ensemble {
+        crate::scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios").join(name)).unwrap()
+    }
+
+    fn check(nlp: &mut ElementNlp, x: &[f64]) {
+        let n = nlp.n();
+        let m = nlp.m();
+        let hstep = 1e-6;
+        // gradient
+        let mut g = vec![0.0; n];
+        nlp.grad_f(x, &mut g);
+        // Jacobian as dense columns by FD of g(x)
+        let (jr, jc) = nlp.jac_structure();
+        let mut jv = vec![0.0; jr.len()];
+        nlp.jac_values(x, &mut jv);
+        let mut jd = std::collections::HashMap::new();
+        for k in 0..jr.len() {
+            jd.insert((jr[k], jc[k]), jv[k]);
+        }
+        // random multipliers for the Hessian
+        let lam: Vec<f64> = (0..m).map(|r| ((r * 7919 % 13) as f64 - 6.0) / 6.0).collect();
+        let sigma = 0.7;
+        let (hr, hc) = nlp.hess_structure();
+        let mut hv = vec![0.0; hr.len()];
+        nlp.hess_values(x, sigma, &lam, &mut hv);
+        let mut hd = std::collections::HashMap::new();
+        for k in 0..hr.len() {
+            hd.insert((hr[k], hc[k]), hv[k]);
+        }
+        // Lagrangian gradient for FD of the Hessian
+        let lag_grad = |nlp: &mut ElementNlp, x: &[f64]| -> Vec<f64> {
+            let mut gf = vec![0.0; n];
+            nlp.grad_f(x, &mut gf);
+            let mut v = vec![0.0; jr.len()];
+            nlp.jac_values(x, &mut v);
+            let mut out: Vec<f64> = gf.iter().map(|a| sigma * a).collect();
+            for k in 0..jr.len() {
+                out[jc[k]] += lam[jr[k]] * v[k];
+            }
+            out
+        };
+        // check a subset of columns (every variable of the first steps and a stride after)
+        let cols: Vec<usize> = (0..n).filter(|k| *k < 60 || k % 37 == 0).collect();
+        for &k in &cols {
+            let mut xp = x.to_vec();
+            let mut xm = x.to_vec();
+            xp[k] += hstep;
+            xm[k] -= hstep;
+            let fd = (nlp.f(&xp) - nlp.f(&xm)) / (2.0 * hstep);
+            assert!(
+                (fd - g[k]).abs() <= 1e-6 * (1.0 + g[k].abs()),
+                "grad {k}: {fd} vs {}",
+                g[k]
+            );
+            let mut gp = vec![0.0; m];
+            let mut gm = vec![0.0; m];
+            nlp.g(&xp, &mut gp);
+            nlp.g(&xm, &mut gm);
+            for r in 0..m {
+                let fd = (gp[r] - gm[r]) / (2.0 * hstep);
+                let an = jd.get(&(r, k)).copied().unwrap_or(0.0);
+                assert!(
+                    (fd - an).abs() <= 1e-6 * (1.0 + an.abs()),
+                    "jac ({r},{k}): fd {fd} vs {an}"
+                );
+            }
+            let lp = lag_grad(nlp, &xp);
+            let lm = lag_grad(nlp, &xm);
+            for j in 0..n {
+                let fd = (lp[j] - lm[j]) / (2.0 * hstep);
+                let an = hd.get(&(j.max(k), j.min(k))).copied().unwrap_or(0.0);
+                assert!(
+                    (fd - an).abs() <= 1e-5 * (1.0 + an.abs()),
+                    "hess ({j},{k}): fd {fd} vs {an}"
+                );
+            }
+        }
+    }
+
+    fn point(ens: &Ensemble, b: &Built) -> Vec<f64> {
+        // a generic interior point: the boundary-condition guess with every control nonzero
+        let mut g = initial_guess(ens, None);
+        for (i, p) in ens.plants.iter().enumerate() {
+            for t in 0..ens.n {
+                for k in 0..p.model.nu() {
+                    g.u[i][t][k] = p.uhi[k] * (0.3 + 0.2 * ((t * 3 + i + k) % 5) as f64 / 5.0);
+                }
+            }
+        }
+        g.w = Some(
+            ens.plants
+                .iter()
+                .map(|_| (0..ens.n).map(|t| 0.2 + 0.1 * (t % 4) as f64).collect())
+                .collect(),
+        );
+        let mut x = b.pack(ens, &g);
+        // move the group coordinates of x_N off the target so log is evaluated away from 0
+        for (i, _) in ens.plants.iter().enumerate() {
+            x[b.xi[i][ens.n]] *= 0.999;
+        }
+        b.nlp.to_scaled(&x)
+    }
+
+    #[test]
+    fn derivatives_match_finite_differences_all_formulations() {
+        for s in ["quick_satellites.toml", "quick_uw.toml"] {
+            let mut ens = scen(s);
+            ens.n = 6;
+            let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();
+            for form in [
+                Formulation::ZState,
+                Formulation::Relax,
+                Formulation::Schedule(mask.clone()),
+                Formulation::Mpcc(1e-3),
+            ] {
+                let mut b = build(&ens, &form);
+                let x = point(&ens, &b);
+                check(&mut b.nlp, &x);
+            }
+        }
+    }
+
+    #[test]
+    fn ipopt_derivative_checker_passes() {
+        let mut ens = scen("quick_uw.toml");
+        ens.n = 8;
+        for form in [Formulation::Relax, Formulation::ZState] {
+            let mut b = build(&ens, &form);
+            let x = point(&ens, &b);
+            let log = std::env::temp_dir().join(format!(
+                "mux-ocp-dercheck-{}-{:?}.txt",
+                std::process::id(),
+                std::mem::discriminant(&form)
+            ));
+            let opts = vec![
+                (
+                    "derivative_test".to_string(),
+                    crate::ipopt::OptValue::Str("second-order".into()),
+                ),
+                (
+                    "derivative_test_perturbation".to_string(),
+                    crate::ipopt::OptValue::Num(1e-7),
+                ),
+                ("max_iter".to_string(), crate::ipopt::OptValue::Int(0)),
+            ];
+            let _ = crate::ipopt::solve(
+                &mut b.nlp,
+                &x,
+                &opts,
+                &crate::ipopt::LogTarget {
+                    file: Some(log.clone()),
+                },
+            )
+            .unwrap();
+            let text = std::fs::read_to_string(&log).unwrap();
+            let _ = std::fs::remove_file(&log);
+            assert!(
+                text.contains("No errors detected by derivative checker"),
+                "derivative checker output:\n{}",
+                &text[..text.len().min(4000)]
+            );
+        }
+    }
+}

@@ -323,6 +323,7 @@ pub fn schedule(
     start: &Trajectory,
     opts: &RunOptions,
     improve: bool,
+    lower_bound: Option<f64>,
     phases: &mut Vec<Phase>,
 ) -> Result<(Trajectory, SolveStatus, Option<Vec<Vec<Vec<f64>>>>, usize), RunError> {
     let (mut traj, ph, b, sol) = solve_phase(ens, "schedule", &Formulation::Schedule(mask.clone()), start, opts, true)?;
@@ -334,8 +335,11 @@ pub fn schedule(
     let mut changed = 0;
     if improve && status.is_solved() {
         let mut round = 0;
-        let mut k_take = usize::MAX;
-        while round < 8 && !INTERRUPTED.load(Ordering::SeqCst) {
+        // batch size: start small (first-order gains overestimate large batches), double on
+        // success, halve on failure
+        let mut k_take = (ens.n / 100).max(1);
+        let gap_ok = |obj: f64| lower_bound.is_some_and(|lb| (obj - lb) <= 1e-5 * obj.abs());
+        while round < 6 && !INTERRUPTED.load(Ordering::SeqCst) && !gap_ok(best_obj) {
             let Some(xi) = adj.as_ref() else { break };
             let gains = switching::gains(ens, &traj, xi);
             let mut cand: Vec<&switching::SwitchGain> = gains
@@ -380,6 +384,7 @@ pub fn schedule(
                 changed += take;
                 adj = Some(adjoints_from_solution(ens, &b2, &sol2));
                 status = SolveStatus::Solved;
+                k_take = take * 2;
             } else {
                 if take <= 1 {
                     break;
@@ -457,7 +462,7 @@ pub fn pipeline(
             }
         }
     }
-    let (traj, status, adj, changed) = schedule(ens, mask, &start2, opts, true, &mut phases)?;
+    let (traj, status, adj, changed) = schedule(ens, mask, &start2, opts, true, lb, &mut phases)?;
     Ok(MethodResult {
         traj,
         status,

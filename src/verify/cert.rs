@@ -1,0 +1,597 @@
+//! Optimality certificates by multiplier reconstruction.
+//!
+//! Given the primal trajectory, every first-order condition is linear in the multipliers, so
+//! reconstructing them is a sign-constrained least-squares problem (a convex QP), solved
+//! here with Ipopt itself. The conditions are those of the discrete PMP written in the NLP's
+//! coordinates: stationarity of the Lagrangian L = J + sum_t <xi_t, x_{t+1} - f> + (group
+//! rows) + bound terms with respect to every free variable. Per variable kind that is:
+//! - group coordinates of g_t, t = 1..N: the group adjoint recursion (MP-ii, theta/rho);
+//! - Euclidean states x_t, t = 1..N-1: the xi recursion with the state-constraint covectors
+//!   mu (MP-ii, MP-v, MP-vi: mu = 0 where the bound is inactive, sign-constrained where active);
+//!   at t = N where the final state is free: transversality (MP-iii);
+//! - controls: the gradient condition over the support cone (MP-iv): equality inside the set,
+//!   sign-constrained at an active bound;
+//! - (certificate A) z_t: chi constant in time (Remark rem:ChiEvo).
+//!
+//! Certificate A (Theorem 1, normal, nu = -1): every control free in U*, with the paper's
+//! z term <chi, z(U_t)> (physical controls). Certificate C (schedule-conditioned DMP,
+//! thm:DMP with the schedule fixed): the active plant's control at each step; inactive
+//! plants' controls fixed at 0; at idle steps every plant's control (zero is the apex of
+//! every axis of the star, so the gradient must vanish for each plant).
+//! Certificate B (abnormal, nu = 0) is met by chi = (c, c) on every feasible multiplexed
+//! trajectory; it is evaluated directly and proves nothing.
+
+use crate::ipopt::{self, Nlp, OptValue};
+use crate::mux::build::{Built, Formulation, build};
+use crate::ocp::Kind;
+use crate::scenario::Ensemble;
+use crate::traj::Trajectory;
+use crate::verify::primal::Where;
+use serde::Serialize;
+
+/// A variable within this distance of a bound (scaled units, relative to the bound) may carry
+/// a sign-constrained multiplier for it (epsilon-active set): interior-point solutions stop
+/// a little inside their active bounds.
+pub const ACTIVE_TOL: f64 = 1e-5;
+
+/// What a variable of the NLP is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Tag {
+    Group { plant: usize, t: usize, k: usize },
+    Euclid { plant: usize, t: usize, k: usize },
+    Control { plant: usize, t: usize, k: usize },
+    Z { t: usize, k: usize },
+}
+
+/// Residual of one condition family.
+#[derive(Debug, Clone, Serialize)]
+pub struct CondResidual {
+    /// Condition (paper's label).
+    pub condition: String,
+    /// Number of scalar equations/inequalities.
+    pub rows: usize,
+    /// Largest absolute residual (scaled NLP units).
+    pub max_abs: f64,
+    /// Largest residual relative to the size of its terms.
+    pub max_rel: f64,
+    /// Where the largest absolute residual is (rows are in the scaled NLP, so comparable).
+    pub worst: Where,
+    /// Where the largest relative residual is.
+    pub worst_rel: Where,
+}
+
+/// One certificate.
+#[derive(Debug, Clone, Serialize)]
+pub struct Certificate {
+    /// A, B or C.
+    pub name: String,
+    /// What it is.
+    pub description: String,
+    /// Whether every condition holds to `tol` (relative).
+    pub holds: bool,
+    /// Tolerance used.
+    pub tol: f64,
+    /// Largest relative residual over all conditions.
+    pub max_rel: f64,
+    /// Per condition.
+    pub conditions: Vec<CondResidual>,
+    /// Where the largest absolute residual over all conditions is.
+    pub worst: Where,
+    /// Status of the least-squares solve.
+    pub lsq_status: String,
+    /// chi (certificate A).
+    pub chi: Option<[f64; 2]>,
+    /// What the user should conclude.
+    pub meaning: String,
+}
+
+/// Reconstructed multipliers of certificate C, physical units.
+#[derive(Debug, Clone)]
+pub struct Adjoints {
+    /// theta[i][t] in g_i*, t = 0..N-1.
+    pub theta: Vec<Vec<Vec<f64>>>,
+    /// xi[i][t], t = 0..N-1 (multiplier of x_{t+1} = f(x_t, u_t)).
+    pub xi: Vec<Vec<Vec<f64>>>,
+    /// mu[i][t] per Euclidean component (paper's sign: <= 0), t = 0..N (0 at t = 0).
+    pub mu: Vec<Vec<Vec<f64>>>,
+    /// Multipliers of every NLP state row (group coordinates too), for switching gains.
+    pub lambda: Vec<Vec<Vec<f64>>>,
+}
+
+fn tags(ens: &Ensemble, b: &Built) -> Vec<Tag> {
+    let mut v = vec![Tag::Z { t: 0, k: 0 }; b.nlp.scale.len()];
+    for (i, p) in ens.plants.iter().enumerate() {
+        let eo = p.model.euclid_offset();
+        for t in 0..=ens.n {
+            for k in 0..p.model.nx() {
+                v[b.xi[i][t] + k] = if k < eo {
+                    Tag::Group { plant: i, t, k }
+                } else {
+                    Tag::Euclid { plant: i, t, k }
+                };
+            }
+            if t < ens.n {
+                for k in 0..p.model.nu() {
+                    v[b.ci[i][t] + k] = Tag::Control { plant: i, t, k };
+                }
+            }
+        }
+    }
+    for (t, &z) in b.zi.iter().enumerate() {
+        v[z] = Tag::Z { t, k: 0 };
+        v[z + 1] = Tag::Z { t, k: 1 };
+    }
+    v
+}
+
+/// The least-squares QP: min 1/2 |r|^2 + eps/2 |y|^2 s.t. E y - r = -grad f, y_b >= 0 (bound mults).
+struct Lsq {
+    ny: usize,
+    nr: usize,
+    rhs: Vec<f64>,
+    // per row: (y index, coefficient)
+    rows: Vec<Vec<(usize, f64)>>,
+    ylo: Vec<f64>,
+    eps: f64,
+}
+
+impl Nlp for Lsq {
+    fn n(&self) -> usize {
+        self.ny + self.nr
+    }
+    fn m(&self) -> usize {
+        self.nr
+    }
+    fn var_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        let mut lo = self.ylo.clone();
+        lo.extend(std::iter::repeat_n(-1e20, self.nr));
+        (lo, vec![1e20; self.ny + self.nr])
+    }
+    fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        (self.rhs.clone(), self.rhs.clone())
+    }
+    fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
+        let (mut r, mut c) = (vec![], vec![]);
+        for (q, row) in self.rows.iter().enumerate() {
+            for (j, _) in row {
+                r.push(q);
+                c.push(*j);
+            }
+            r.push(q);
+            c.push(self.ny + q);
+        }
+        (r, c)
+    }
+    fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
+        let n = self.ny + self.nr;
+        ((0..n).collect(), (0..n).collect())
+    }
+    fn f(&mut self, x: &[f64]) -> f64 {
+        0.5 * x[self.ny..].iter().map(|v| v * v).sum::<f64>()
+            + 0.5 * self.eps * x[..self.ny].iter().map(|v| v * v).sum::<f64>()
+    }
+    fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
+        for k in 0..x.len() {
+            g[k] = if k < self.ny { self.eps * x[k] } else { x[k] };
+        }
+    }
+    fn g(&mut self, x: &[f64], g: &mut [f64]) {
+        for (q, row) in self.rows.iter().enumerate() {
+            g[q] = row.iter().map(|(j, a)| a * x[*j]).sum::<f64>() - x[self.ny + q];
+        }
+    }
+    fn jac_values(&mut self, _x: &[f64], v: &mut [f64]) {
+        let mut s = 0;
+        for row in &self.rows {
+            for (_, a) in row {
+                v[s] = *a;
+                s += 1;
+            }
+            v[s] = -1.0;
+            s += 1;
+        }
+    }
+    fn hess_values(&mut self, _x: &[f64], sigma: f64, _l: &[f64], v: &mut [f64]) {
+        for k in 0..v.len() {
+            v[k] = sigma * if k < self.ny { self.eps } else { 1.0 };
+        }
+    }
+}
+
+/// Which certificate to reconstruct.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Which {
+    /// Theorem 1, normal case.
+    A,
+    /// Schedule-conditioned DMP.
+    C,
+}
+
+/// Reconstruct the multipliers for certificate A or C and report the residuals.
+pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) -> (Certificate, Option<Adjoints>) {
+    let mask = traj.schedule();
+    let form = match which {
+        Which::A => Formulation::ZState,
+        Which::C => Formulation::Schedule(mask.clone()),
+    };
+    let mut b = build(ens, &form);
+    if which == Which::A {
+        // the paper's z on physical controls
+        for e in b.nlp.elements.iter_mut() {
+            if let Kind::ZState { umax, .. } = &mut e.kind {
+                umax.iter_mut().for_each(|v| *v = 1.0);
+            }
+        }
+    }
+    let mut start = traj.clone();
+    start.w = None;
+    let mut xp = b.pack(ens, &start);
+    // pack clamps to bounds; keep the trajectory's own values for the checks
+    for (i, p) in ens.plants.iter().enumerate() {
+        for t in 0..=ens.n {
+            xp[b.xi[i][t]..b.xi[i][t] + p.model.nx()].copy_from_slice(&traj.x[i][t]);
+            if t < ens.n {
+                xp[b.ci[i][t]..b.ci[i][t] + p.model.nu()].copy_from_slice(&traj.u[i][t]);
+            }
+        }
+    }
+    if which == Which::A {
+        let mut z = [0.0, 0.0];
+        let nus: Vec<usize> = ens.plants.iter().map(|p| p.model.nu()).collect();
+        for t in 0..=ens.n {
+            xp[b.zi[t]] = z[0];
+            xp[b.zi[t] + 1] = z[1];
+            if t < ens.n {
+                let us: Vec<f64> = (0..ens.plants.len())
+                    .flat_map(|i| traj.u[i][t].iter().copied())
+                    .collect();
+                let dz = crate::ocp::z_map(&us, &nus, ens.m);
+                z[0] += dz[0];
+                z[1] += dz[1];
+            }
+        }
+    }
+    let x = b.nlp.to_scaled(&xp);
+    let n = x.len();
+    let m = b.nlp.m();
+    let mut grad = vec![0.0; n];
+    b.nlp.grad_f(&x, &mut grad);
+    let (jr, jc) = b.nlp.jac_structure();
+    let mut jv = vec![0.0; jr.len()];
+    b.nlp.jac_values(&x, &mut jv);
+    let mut cols: Vec<Vec<(usize, f64)>> = vec![vec![]; n];
+    for k in 0..jr.len() {
+        cols[jc[k]].push((jr[k], jv[k]));
+    }
+    let tg = tags(ens, &b);
+    let (xl, xu) = b.nlp.var_bounds();
+    let idle: Vec<bool> = mask.iter().map(|r| r.iter().all(|a| !a)).collect();
+    // choose the rows (free variables) and bound multipliers
+    let mut rows = vec![];
+    let mut rhs = vec![];
+    let mut row_var = vec![];
+    let mut ylo = vec![-1e20; m];
+    let mut bmult: Vec<(usize, f64)> = vec![]; // (var, sign)
+    for k in 0..n {
+        let included = match tg[k] {
+            Tag::Control { plant, t, .. } => which == Which::A || mask[t][plant] || idle[t],
+            Tag::Z { t, .. } => t > 0 && t < ens.n,
+            _ => xl[k] < xu[k],
+        };
+        if !included {
+            continue;
+        }
+        let mut row: Vec<(usize, f64)> = cols[k].clone();
+        // bounds of the variable as the certificate sees them
+        let (lo, hi) = match tg[k] {
+            Tag::Control { plant, k: c, .. } => {
+                let p = &ens.plants[plant];
+                (p.ulo[c] / b.nlp.scale[k], p.uhi[c] / b.nlp.scale[k])
+            }
+            _ => (xl[k], xu[k]),
+        };
+        let act = |bd: f64| bd.abs() < 1e19 && (x[k] - bd).abs() <= ACTIVE_TOL * bd.abs().max(1.0);
+        if act(lo) {
+            row.push((m + bmult.len(), -1.0));
+            bmult.push((k, -1.0));
+            ylo.push(0.0);
+        }
+        if act(hi) {
+            row.push((m + bmult.len(), 1.0));
+            bmult.push((k, 1.0));
+            ylo.push(0.0);
+        }
+        rows.push(row);
+        rhs.push(-grad[k]);
+        row_var.push(k);
+    }
+    let ny = m + bmult.len();
+    let mut lsq = Lsq {
+        ny,
+        nr: rows.len(),
+        rhs,
+        rows,
+        ylo,
+        eps: 1e-12,
+    };
+    let y0 = vec![0.0; ny + lsq.nr];
+    let opts = vec![
+        ("tol".to_string(), OptValue::Num(1e-13)),
+        ("hessian_constant".into(), OptValue::Str("yes".into())),
+        ("jac_c_constant".into(), OptValue::Str("yes".into())),
+        ("jac_d_constant".into(), OptValue::Str("yes".into())),
+        ("max_iter".into(), OptValue::Int(500)),
+        ("mu_strategy".into(), OptValue::Str("adaptive".into())),
+    ];
+    let sol = ipopt::solve(&mut lsq, &y0, &opts, &ipopt::LogTarget::default());
+    let (status, y) = match sol {
+        Ok(s) => (s.code.name(), s.x),
+        Err(e) => (e.to_string(), vec![0.0; ny + lsq.nr]),
+    };
+    // residuals per condition family
+    let mut fam: Vec<(String, Vec<(f64, f64, usize)>)> = vec![];
+    let label = |k: usize| -> String {
+        match tg[k] {
+            Tag::Group { .. } => "MP-ii group adjoint (theta, rho)".into(),
+            Tag::Euclid { t, .. } if t == ens.n => "MP-iii transversality (free final state)".into(),
+            Tag::Euclid { .. } => "MP-ii Euclidean adjoint (xi) with MP-v/vi (mu)".into(),
+            Tag::Control { .. } => "MP-iv gradient over the support cone".into(),
+            Tag::Z { .. } => "chi constant (rem:ChiEvo)".into(),
+        }
+    };
+    let mut terms_max: f64 = 0.0;
+    let mut per_row = vec![];
+    for (q, &k) in row_var.iter().enumerate() {
+        let r = lsq.rows[q].iter().map(|(j, a)| a * y[*j]).sum::<f64>() + grad[k];
+        let terms = grad[k].abs() + lsq.rows[q].iter().map(|(j, a)| (a * y[*j]).abs()).sum::<f64>();
+        terms_max = terms_max.max(terms);
+        per_row.push((r, terms, k));
+    }
+    let floor = terms_max * 1e-6 + 1e-300;
+    for (r, terms, k) in per_row {
+        let l = label(k);
+        match fam.iter_mut().find(|f| f.0 == l) {
+            Some(f) => f.1.push((r, terms, k)),
+            None => fam.push((l, vec![(r, terms, k)])),
+        }
+    }
+    let mut conds = vec![];
+    let mut max_rel: f64 = 0.0;
+    let mut worst_abs = (0.0f64, row_var.first().copied().unwrap_or(0));
+    for (l, v) in fam {
+        let mut ma: f64 = 0.0;
+        let mut mr: f64 = 0.0;
+        let (mut wk, mut wr) = (v[0].2, v[0].2);
+        for (r, terms, k) in &v {
+            if r.abs() > ma || (r.is_nan() && !ma.is_nan()) {
+                ma = r.abs();
+                wk = *k;
+            }
+            let rel = r.abs() / terms.max(floor);
+            if rel > mr || (rel.is_nan() && !mr.is_nan()) {
+                mr = rel;
+                wr = *k;
+            }
+        }
+        max_rel = max_rel.max(mr);
+        if ma > worst_abs.0 {
+            worst_abs = (ma, wk);
+        }
+        conds.push(CondResidual {
+            condition: l,
+            rows: v.len(),
+            max_abs: ma,
+            max_rel: mr,
+            worst: where_of(ens, tg[wk]),
+            worst_rel: where_of(ens, tg[wr]),
+        });
+    }
+    let solved = status == "SolveSucceeded" || status == "SolvedToAcceptableLevel";
+    let holds = solved && max_rel <= tol;
+    let os = b.nlp.obj_scale;
+    let chi = (which == Which::A).then(|| {
+        // z rows have row scale 1 and z scale 1: chi = lambda / obj_scale (row of step 0)
+        let r0 = b
+            .nlp
+            .elements
+            .iter()
+            .find(|e| matches!(e.kind, Kind::ZState { .. }))
+            .map(|e| e.row0)
+            .unwrap_or(0);
+        [y[r0] / os, y[r0 + 1] / os]
+    });
+    let (name, description, meaning) = match which {
+        Which::A => (
+            "A",
+            "Theorem 1 / Corollary 1, normal case (nu = -1): all controls over U*, chi constant",
+            if holds {
+                "normal multipliers exist: the trajectory satisfies the paper's main result non-vacuously"
+            } else {
+                "no normal multipliers fit: Theorem 1 holds here only through the vacuous abnormal case (B); this is expected at good multiplexed solutions (a schedule cannot change under small perturbations) and is not a defect"
+            },
+        ),
+        Which::C => (
+            "C",
+            "schedule-conditioned discrete PMP (thm:DMP with the schedule fixed; idle steps need a vanishing gradient for every plant)",
+            if holds {
+                "first-order optimal for its schedule: a local optimum of the multiplexed problem up to switching (see the switching gains)"
+            } else {
+                "NOT first-order optimal for its own schedule: some step can be improved by a small change of its controls (see `worst`)"
+            },
+        ),
+    };
+    let cert = Certificate {
+        name: name.into(),
+        description: description.into(),
+        holds,
+        tol,
+        max_rel,
+        conditions: conds,
+        worst: if row_var.is_empty() {
+            Where::default()
+        } else {
+            where_of(ens, tg[worst_abs.1])
+        },
+        lsq_status: status,
+        chi,
+        meaning: meaning.into(),
+    };
+    let adj = (which == Which::C).then(|| adjoints(ens, traj, &b, &y, &bmult));
+    (cert, adj)
+}
+
+fn where_of(ens: &Ensemble, t: Tag) -> Where {
+    match t {
+        Tag::Group { plant, t, k } | Tag::Euclid { plant, t, k } => Where {
+            step: t,
+            plant: ens.plants[plant].name.clone(),
+            component: ens.plants[plant].model.state_names()[k].into(),
+        },
+        Tag::Control { plant, t, k } => Where {
+            step: t,
+            plant: ens.plants[plant].name.clone(),
+            component: ens.plants[plant].model.info().controls[k].into(),
+        },
+        Tag::Z { t, k } => Where {
+            step: t,
+            plant: String::new(),
+            component: format!("z{}", k + 1),
+        },
+    }
+}
+
+/// Physical multipliers: xi from the dynamics rows, theta = dexp(phi_t)^T mu_t with mu_t the
+/// left-trivialized covector of the group rows (phi_t = log(g_t^{-1} g_{t+1})), mu from the
+/// bound multipliers (paper's sign convention, c = (x^2 - x_max^2)/2).
+fn adjoints(ens: &Ensemble, traj: &Trajectory, b: &Built, y: &[f64], bmult: &[(usize, f64)]) -> Adjoints {
+    use crate::lie::{LieGroup, Se2, So2};
+    use nalgebra::{DMatrix, DVector};
+    let os = b.nlp.obj_scale;
+    let mut theta = vec![];
+    let mut xi = vec![];
+    let mut mu = vec![];
+    let mut lambda = vec![];
+    let mut bm = std::collections::HashMap::new();
+    for (q, (k, sgn)) in bmult.iter().enumerate() {
+        *bm.entry(*k).or_insert(0.0) += sgn * y[b.nlp.m() + q];
+    }
+    for (i, p) in ens.plants.iter().enumerate() {
+        let s = crate::mux::build::state_scale(p);
+        let eo = p.model.euclid_offset();
+        let nx = p.model.nx();
+        let mut th_i = vec![];
+        let mut xi_i = vec![];
+        let mut lam_i = vec![];
+        for t in 0..ens.n {
+            let lam: Vec<f64> = (0..nx).map(|k| y[b.dyn_row[i][t] + k] / s[k] / os).collect();
+            xi_i.push(lam[eo..].to_vec());
+            lam_i.push(lam.clone());
+            let xn = &traj.x[i][t + 1];
+            let (c, sn) = (xn[0], xn[1]);
+            let mut mut_ = vec![lam[0] * -sn + lam[1] * c];
+            if eo == 4 {
+                // R_{t+1}^T lambda_p
+                mut_.push(c * lam[2] + sn * lam[3]);
+                mut_.push(-sn * lam[2] + c * lam[3]);
+            }
+            let g = |x: &[f64]| {
+                let mut m = DMatrix::identity(3, 3);
+                m[(0, 0)] = x[0];
+                m[(0, 1)] = -x[1];
+                m[(1, 0)] = x[1];
+                m[(1, 1)] = x[0];
+                if eo == 4 {
+                    m[(0, 2)] = x[2];
+                    m[(1, 2)] = x[3];
+                }
+                m
+            };
+            let th = if eo == 4 {
+                let rel = Se2::inverse(&g(&traj.x[i][t])) * g(xn);
+                let phi = Se2::log(&rel);
+                (Se2::dexp(&phi).transpose() * DVector::from_vec(mut_))
+                    .as_slice()
+                    .to_vec()
+            } else {
+                let _ = So2::DIM;
+                mut_
+            };
+            th_i.push(th);
+        }
+        let mut mu_i = vec![];
+        for t in 0..=ens.n {
+            mu_i.push(
+                (eo..nx)
+                    .map(|k| {
+                        let v = b.xi[i][t] + k;
+                        let zz = bm.get(&v).copied().unwrap_or(0.0) / s[k] / os;
+                        let xv = traj.x[i][t][k];
+                        if zz != 0.0 && xv != 0.0 { -zz / xv } else { 0.0 }
+                    })
+                    .collect(),
+            );
+        }
+        theta.push(th_i);
+        xi.push(xi_i);
+        mu.push(mu_i);
+        lambda.push(lam_i);
+    }
+    Adjoints { theta, xi, mu, lambda }
+}
+
+/// Certificate B: max over steps of |D_u <chi, z(U_t)>| for chi = (1, 1)/sqrt 2, nu = 0 and
+/// every other multiplier zero. It vanishes on every multiplexed trajectory.
+pub fn certificate_b(ens: &Ensemble, traj: &Trajectory) -> Certificate {
+    use num_dual::Dual64;
+    let nus: Vec<usize> = ens.plants.iter().map(|p| p.model.nu()).collect();
+    let mut worst: f64 = 0.0;
+    let mut ws = 0;
+    for t in 0..ens.n {
+        let us: Vec<f64> = (0..ens.plants.len())
+            .flat_map(|i| traj.u[i][t].iter().copied())
+            .collect();
+        for k in 0..us.len() {
+            let mut ud: Vec<Dual64> = us.iter().map(|v| Dual64::from_re(*v)).collect();
+            ud[k].eps = 1.0;
+            let z = crate::ocp::z_map(&ud, &nus, ens.m);
+            let g = (z[0].eps + z[1].eps) / std::f64::consts::SQRT_2;
+            if g.abs() > worst {
+                worst = g.abs();
+                ws = t;
+            }
+        }
+    }
+    Certificate {
+        name: "B".into(),
+        description: "Theorem 1, abnormal case (nu = 0) with chi = (1, 1)/sqrt(2), all other multipliers zero".into(),
+        holds: worst <= 1e-9,
+        tol: 1e-9,
+        max_rel: worst,
+        conditions: vec![CondResidual {
+            condition: "MP-iv: |D_u <chi, z(U_t)>|".into(),
+            rows: ens.n,
+            max_abs: worst,
+            max_rel: worst,
+            worst: Where {
+                step: ws,
+                plant: String::new(),
+                component: String::new(),
+            },
+            worst_rel: Where {
+                step: ws,
+                plant: String::new(),
+                component: String::new(),
+            },
+        }],
+        worst: Where {
+            step: ws,
+            plant: String::new(),
+            component: String::new(),
+        },
+        lsq_status: "closed form".into(),
+        chi: Some([std::f64::consts::FRAC_1_SQRT_2; 2]),
+        meaning:
+            "met by EVERY feasible multiplexed trajectory (paper-notes item 1): it proves nothing about optimality"
+                .into(),
+    }
+}

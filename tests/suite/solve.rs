@@ -1,0 +1,177 @@
+use crate::util::*;
+
+#[test]
+fn pipeline_solves_quick_satellites_multiplexed_and_verified() {
+    let t = Tmp::new("solve-sat");
+    let out = t.0.to_str().unwrap();
+    let o = run(&[
+        "solve",
+        scenario("quick_satellites.toml").to_str().unwrap(),
+        "--out-dir",
+        out,
+        "--json",
+        "--quiet",
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let j = json(&o);
+    assert_eq!(j["status"], "solved");
+    assert_eq!(j["method"], "pipeline");
+    assert_eq!(j["multiplex_violation"].as_f64().unwrap(), 0.0);
+    assert!(j["max_dynamics_residual"].as_f64().unwrap() <= 1e-9);
+    let obj = j["objective"].as_f64().unwrap();
+    let lb = j["lower_bound"].as_f64().unwrap();
+    assert!(
+        lb <= obj * (1.0 + 1e-9),
+        "relaxed bound {lb} above multiplexed cost {obj}"
+    );
+    assert!(j["gap"].as_f64().unwrap() < 0.01);
+    for k in [
+        "scenario",
+        "iterations",
+        "wall_seconds",
+        "trajectory",
+        "phases",
+        "verify",
+    ] {
+        assert!(!j[k].is_null(), "missing {k}");
+    }
+    assert_eq!(j["verify"]["verdict"], "pass");
+    assert!(t.path("quick_satellites.csv").exists() && t.path("quick_satellites.json").exists());
+    // the CSV re-simulates: states follow from controls through the model
+    let (h, rows) = read_csv(&t.path("quick_satellites.csv"));
+    assert_eq!(rows.len(), 101);
+    let hstep = 0.1;
+    for p in ["sat1", "sat2"] {
+        let (ic, is, ip, it) = (
+            col(&h, &format!("{p}.R11")),
+            col(&h, &format!("{p}.R21")),
+            col(&h, &format!("{p}.pi")),
+            col(&h, &format!("{p}.tau")),
+        );
+        let f = |r: &Vec<String>, k: usize| r[k].parse::<f64>().unwrap();
+        for t in 0..100 {
+            let (c, s, pi, tau) = (f(&rows[t], ic), f(&rows[t], is), f(&rows[t], ip), f(&rows[t], it));
+            let a = (1.0 - (hstep * pi).powi(2)).sqrt();
+            let b = hstep * pi;
+            assert!((f(&rows[t + 1], ic) - (c * a - s * b)).abs() <= 1e-9);
+            assert!((f(&rows[t + 1], is) - (s * a + c * b)).abs() <= 1e-9);
+            assert!((f(&rows[t + 1], ip) - (pi + hstep * tau)).abs() <= 1e-9);
+            // exactly one plant driven, inactive control exactly zero
+            let act = &rows[t][col(&h, "active")];
+            assert!(act == "sat1" || act == "sat2" || act.is_empty());
+            if act != p {
+                assert_eq!(tau, 0.0);
+            }
+        }
+        assert!(rows[100][it].is_empty(), "controls empty at t = N");
+    }
+}
+
+#[test]
+fn pipeline_solves_quick_uw_on_se2() {
+    let t = Tmp::new("solve-uw");
+    let o = run(&[
+        "solve",
+        scenario("quick_uw.toml").to_str().unwrap(),
+        "--out-dir",
+        t.0.to_str().unwrap(),
+        "--json",
+        "--quiet",
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let j = json(&o);
+    assert_eq!(j["status"], "solved");
+    assert_eq!(j["multiplexed"], true);
+    assert!(j["primal"]["final_error"].as_f64().unwrap() <= 1e-7);
+    assert_eq!(j["verify"]["certificate_c"]["holds"], true);
+}
+
+#[test]
+fn zstate_runs_and_reports_honestly() {
+    let t = Tmp::new("zstate");
+    let o = run(&[
+        "solve",
+        scenario("quick_satellites.toml").to_str().unwrap(),
+        "--method",
+        "zstate",
+        "--out-dir",
+        t.0.to_str().unwrap(),
+        "--json",
+        "--quiet",
+    ]);
+    let j = json(&o);
+    assert_eq!(j["method"], "zstate");
+    // whatever Ipopt says, the exit code follows the measured multiplexing, never z_N
+    let mux = j["multiplex_violation"].as_f64().unwrap();
+    let ok = j["status"] == "solved" && mux <= 1e-6 && j["feasible"] == true;
+    assert_eq!(code(&o), if ok { 0 } else { 1 }, "{j}");
+    assert!(t.path("quick_satellites.csv").exists());
+}
+
+#[test]
+fn same_scenario_gives_byte_identical_csv() {
+    let t = Tmp::new("determinism");
+    let a = t.path("a");
+    let b = t.path("b");
+    for d in [&a, &b] {
+        let o = run(&[
+            "solve",
+            scenario("quick_uw.toml").to_str().unwrap(),
+            "--out-dir",
+            d.to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert_eq!(code(&o), 0);
+    }
+    let x = std::fs::read(a.join("quick_uw.csv")).unwrap();
+    let y = std::fs::read(b.join("quick_uw.csv")).unwrap();
+    assert!(x == y, "CSV differs between two identical runs");
+}
+
+#[test]
+fn schedule_method_keeps_inactive_controls_exactly_zero() {
+    let t = Tmp::new("schedule");
+    let out = t.0.to_str().unwrap();
+    let o = run(&[
+        "solve",
+        scenario("quick_satellites.toml").to_str().unwrap(),
+        "--out-dir",
+        out,
+        "--quiet",
+    ]);
+    assert_eq!(code(&o), 0);
+    // hand-made schedule: alternate every 10 steps
+    let (h, mut rows) = read_csv(&t.path("quick_satellites.csv"));
+    let ia = col(&h, "active");
+    for (t, r) in rows.iter_mut().enumerate().take(100) {
+        r[ia] = if (t / 10) % 2 == 0 {
+            "sat1".into()
+        } else {
+            "sat2".into()
+        };
+        for p in ["sat1", "sat2"] {
+            r[col(&h, &format!("{p}.tau"))] = if r[ia] == p { "0.001".into() } else { "0".into() };
+        }
+    }
+    let sched = t.path("sched.csv");
+    write_csv(&sched, &h, &rows);
+    let o = run(&[
+        "solve",
+        scenario("quick_satellites.toml").to_str().unwrap(),
+        "--method",
+        "schedule",
+        "--schedule",
+        sched.to_str().unwrap(),
+        "--out-dir",
+        t.path("s").to_str().unwrap(),
+        "--json",
+        "--quiet",
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let (h2, rows2) = read_csv(&t.path("s/quick_satellites.csv"));
+    for (t, r) in rows2.iter().enumerate().take(100) {
+        let on = if (t / 10) % 2 == 0 { "sat1" } else { "sat2" };
+        let off = if on == "sat1" { "sat2" } else { "sat1" };
+        assert_eq!(r[col(&h2, &format!("{off}.tau"))], "0", "step {t}");
+    }
+}
