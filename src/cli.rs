@@ -157,34 +157,13 @@ pub fn run(cli: Cli) -> Result<u8, InputError> {
             Ok(0)
         }
         Cmd::Models => {
-            for m in crate::plant::all_models() {
+            for m in crate::plant::MODEL_DOCS {
                 println!("{} (group {}):", m.name, m.group);
-                println!(
-                    "  parameters: inertia (default 1){}",
-                    if m.name == "uw_vehicle" {
-                        ", mass (default 1)"
-                    } else {
-                        ""
-                    }
-                );
-                println!(
-                    "  state keys (initial/final/bounds): angle_deg | angle, {}",
-                    m.group_extra
-                        .iter()
-                        .chain(m.euclid)
-                        .copied()
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                );
-                println!("  controls (bounds required): {}", m.controls.join(", "));
-                let cols: Vec<&str> = ["R11", "R12", "R21", "R22"]
-                    .iter()
-                    .copied()
-                    .chain(m.group_extra.iter().copied())
-                    .chain(m.euclid.iter().copied())
-                    .chain(m.controls.iter().copied())
-                    .collect();
-                println!("  CSV columns: <plant>.{{{}}}", cols.join(","));
+                println!("  parameters:      {}", m.params);
+                println!("  group keys:      {}", m.group_keys);
+                println!("  Euclidean state: {}", m.euclid);
+                println!("  controls:        {} (bounds required)", m.controls);
+                println!("  CSV columns:     <plant>.{{{}}}", m.columns);
             }
             Ok(0)
         }

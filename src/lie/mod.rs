@@ -1,4 +1,4 @@
-//! Matrix Lie groups used by the plants: SO(2) and SE(2) (SO(3) can sit beside them).
+//! Matrix Lie groups used by the plants: SO(2), SE(2) and SO(3).
 //!
 //! Every group implements [`LieGroup`]: elements are their matrices (never angles), tangent
 //! vectors are coordinate vectors in a fixed order documented per group. The maps the
@@ -7,11 +7,13 @@
 
 pub mod se2;
 pub mod so2;
+pub mod so3;
 
 use nalgebra::{DMatrix, DVector};
 
 pub use se2::Se2;
 pub use so2::So2;
+pub use so3::So3;
 
 /// Below this norm, closed forms switch to their Taylor branches.
 pub const EPS: f64 = 1e-8;

@@ -144,6 +144,19 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
                 },
                 cv,
             );
+            let eo = p.model.euclid_offset();
+            if p.q.iter().any(|q| *q != 0.0) {
+                b.objective(
+                    Kind::StateCost { q: p.q.clone() },
+                    (xi[i][t] + eo..xi[i][t] + nx).collect(),
+                );
+            }
+            if t >= 1 {
+                for (idx, mx) in &p.norm_bounds {
+                    let vars: Vec<usize> = idx.iter().map(|k| xi[i][t] + eo + k).collect();
+                    b.constraint(Kind::NormBound, vars, vec![1.0 / (mx * mx)], &[-INF], &[1.0]);
+                }
+            }
         }
         match form {
             Formulation::ZState => {
@@ -198,6 +211,15 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
         }
     }
     for (i, p) in ens.plants.iter().enumerate() {
+        if let Some(term) = &p.terminal {
+            b.objective(
+                Kind::TerminalCost {
+                    plant: i,
+                    terminal: term.clone(),
+                },
+                (xi[i][nn]..xi[i][nn] + p.model.nx()).collect(),
+            );
+        }
         if p.final_group_fixed() {
             let gd = p.model.group_dim();
             let ng = p.model.euclid_offset();
@@ -324,100 +346,128 @@ impl Built {
 /// between the end values plus a sine bump sized to cover the group distance), tracked by
 /// simulating the model forward with clipped controls; plants not in `mask` coast.
 pub fn initial_guess(ens: &Ensemble, mask: Option<&[Vec<bool>]>) -> Trajectory {
+    use crate::plant::GroupKind;
     let nn = ens.n;
     let h = ens.h;
     let mm = ens.plants.len();
     let mut tx = vec![vec![]; mm];
     let mut tu = vec![vec![]; mm];
-    let ssum: f64 = (0..nn)
-        .map(|t| (std::f64::consts::PI * t as f64 / nn as f64).sin())
-        .sum::<f64>()
-        .max(1e-12);
+    let bump = |t: usize| (std::f64::consts::PI * t as f64 / nn as f64).sin();
+    let ssum: f64 = (0..nn).map(bump).sum::<f64>().max(1e-12);
     for (i, p) in ens.plants.iter().enumerate() {
         let md = &p.model;
         let eo = md.euclid_offset();
         let nx = md.nx();
-        let j = md.inertia();
-        // end values of the Euclidean part (free -> initial)
-        let ef: Vec<f64> = (eo..nx)
-            .map(|k| if p.xf[k].is_nan() { p.x0[k] } else { p.xf[k] })
+        let ne = md.ne();
+        // end values of the Euclidean part: fixed final, else terminal target, else initial
+        let ef: Vec<f64> = (0..ne)
+            .map(|k| {
+                if !p.xf[eo + k].is_nan() {
+                    p.xf[eo + k]
+                } else if let Some(t) = p.terminal.as_ref().filter(|t| t.weights[k] > 0.0) {
+                    t.target[k]
+                } else {
+                    p.x0[eo + k]
+                }
+            })
             .collect();
         let e0: Vec<f64> = p.x0[eo..].to_vec();
-        // group distance
-        let (dth, dp) = if p.final_group_fixed() {
-            let mut err = vec![0.0; md.group_dim()];
-            md.group_error(&p.x0, &p.xf[..eo], &mut err);
-            let dp = if eo > 2 {
-                [p.xf[2] - p.x0[2], p.xf[3] - p.x0[3]]
-            } else {
-                [0.0, 0.0]
-            };
-            (-err[0], dp)
-        } else {
-            (0.0, [0.0, 0.0])
-        };
         let lerp = |k: usize, t: usize| e0[k] + (ef[k] - e0[k]) * t as f64 / nn as f64;
-        let bump = |t: usize| (std::f64::consts::PI * t as f64 / nn as f64).sin();
-        let sum_lerp_pi: f64 = (0..nn).map(|t| lerp(0, t)).sum();
-        let a_pi = (dth * j / h - sum_lerp_pi) / ssum;
-        // world-frame velocity bump for the position (SE(2))
-        let th0 = p.x0[1].atan2(p.x0[0]);
-        let thf = th0 + dth;
-        let vw0 = [
-            th0.cos() * e0.get(1).copied().unwrap_or(0.0) - th0.sin() * e0.get(2).copied().unwrap_or(0.0),
-            th0.sin() * e0.get(1).copied().unwrap_or(0.0) + th0.cos() * e0.get(2).copied().unwrap_or(0.0),
-        ];
-        let vwf = [
-            thf.cos() * ef.get(1).copied().unwrap_or(0.0) - thf.sin() * ef.get(2).copied().unwrap_or(0.0),
-            thf.sin() * ef.get(1).copied().unwrap_or(0.0) + thf.cos() * ef.get(2).copied().unwrap_or(0.0),
-        ];
-        let a_v = [0, 1].map(|d| {
-            (dp[d] / h
-                - (0..nn)
-                    .map(|t| vw0[d] + (vwf[d] - vw0[d]) * t as f64 / nn as f64)
-                    .sum::<f64>())
-                / ssum
-        });
+        // the group displacement to cover: rho = log(g_0^{-1} g_f)
+        let gtarget: Option<Vec<f64>> = if p.final_group_fixed() {
+            Some(p.xf[..eo].to_vec())
+        } else {
+            p.terminal
+                .as_ref()
+                .filter(|t| t.group_weight > 0.0)
+                .map(|t| t.group_target.clone())
+        };
+        let mut rho = vec![0.0; md.group_dim()];
+        if let Some(gt) = &gtarget {
+            // log(g_0^{-1} g_f) = -log(g_f^{-1} g_0) for the rotation part
+            md.group_error(&p.x0, gt, &mut rho);
+            rho.iter_mut().for_each(|v| *v = -*v);
+        }
+        // bump amplitudes per Euclidean component (momentum covering the rotation)
+        let mut amp = vec![0.0; ne];
+        let sum_lerp = |k: usize| (0..nn).map(|t| lerp(k, t)).sum::<f64>();
+        match md {
+            Model::Satellite { inertia } | Model::UwVehicle { inertia, .. } => {
+                amp[0] = (rho[0] * inertia / h - sum_lerp(0)) / ssum;
+            }
+            Model::RigidBody { inertia, .. } => {
+                for k in 0..3 {
+                    let jr: f64 = (0..3).map(|l| inertia[3 * k + l] * rho[l]).sum();
+                    amp[k] = (jr / h - sum_lerp(k)) / ssum;
+                }
+            }
+            Model::Linear { .. } => {}
+        }
+        // SE(2): a world-frame velocity profile that covers the position change
+        let th0 = if eo >= 2 { p.x0[1].atan2(p.x0[0]) } else { 0.0 };
+        let thf = th0 + rho.first().copied().unwrap_or(0.0);
+        let world = |th: f64, v: &[f64]| [th.cos() * v[1] - th.sin() * v[2], th.sin() * v[1] + th.cos() * v[2]];
+        let (vw0, vwf, a_v) = if md.group() == GroupKind::Se2 {
+            let vw0 = world(th0, &e0);
+            let vwf = world(thf, &ef);
+            let dp = match &gtarget {
+                Some(gt) => [gt[2] - p.x0[2], gt[3] - p.x0[3]],
+                None => [0.0, 0.0],
+            };
+            let a_v = [0, 1].map(|d| {
+                (dp[d] / h
+                    - (0..nn)
+                        .map(|t| vw0[d] + (vwf[d] - vw0[d]) * t as f64 / nn as f64)
+                        .sum::<f64>())
+                    / ssum
+            });
+            (vw0, vwf, a_v)
+        } else {
+            ([0.0; 2], [0.0; 2], [0.0; 2])
+        };
         let mut x = p.x0.clone();
         for t in 0..=nn {
             tx[i].push(x.clone());
             if t == nn {
                 break;
             }
-            // desired Euclidean state at t+1
             let tt = t + 1;
-            let mut des: Vec<f64> = (0..nx - eo).map(|k| lerp(k, tt)).collect();
-            des[0] += a_pi * bump(tt);
-            if nx - eo == 3 {
+            let mut des: Vec<f64> = (0..ne).map(|k| lerp(k, tt) + amp[k] * bump(tt)).collect();
+            if md.group() == GroupKind::Se2 {
                 let fr = tt as f64 / nn as f64;
                 let vw = [0, 1].map(|d| vw0[d] + (vwf[d] - vw0[d]) * fr + a_v[d] * bump(tt));
                 let (c, s) = (x[0], x[1]);
                 des[1] = c * vw[0] + s * vw[1];
                 des[2] = -s * vw[0] + c * vw[1];
             }
-            for k in 0..des.len() {
-                des[k] = des[k].clamp(p.xlo[eo + k] * 0.98, p.xhi[eo + k] * 0.98);
+            for k in 0..ne {
+                let (lo, hi) = (p.xlo[eo + k], p.xhi[eo + k]);
+                des[k] = des[k].clamp(
+                    if lo.is_finite() { 0.98 * lo } else { lo },
+                    if hi.is_finite() { 0.98 * hi } else { hi },
+                );
             }
             let on = mask.map(|m| m[t][i]).unwrap_or(true);
-            let mut u = vec![0.0; md.nu()];
+            let nu = md.nu();
+            let mut u = vec![0.0; nu];
             if on {
-                // controls enter the Euclidean part affinely: solve for them component-wise
+                // the controls enter affinely: least squares on the Euclidean rows, then clip
                 let mut f0 = vec![0.0; nx];
                 md.step(h, &x, &u, &mut f0);
-                for k in 0..md.nu() {
-                    let mut e = vec![0.0; md.nu()];
+                let mut bm = nalgebra::DMatrix::zeros(ne, nu);
+                for k in 0..nu {
+                    let mut e = vec![0.0; nu];
                     e[k] = 1.0;
                     let mut f1 = vec![0.0; nx];
                     md.step(h, &x, &e, &mut f1);
-                    // the state component most affected by control k
-                    let (kk, g) = (eo..nx)
-                        .map(|r| (r, f1[r] - f0[r]))
-                        .fold(
-                            (eo, 0.0f64),
-                            |a: (usize, f64), b| if b.1.abs() > a.1.abs() { b } else { a },
-                        );
-                    if g != 0.0 {
-                        u[k] = ((des[kk - eo] - f0[kk]) / g).clamp(p.ulo[k], p.uhi[k]);
+                    for r in 0..ne {
+                        bm[(r, k)] = f1[eo + r] - f0[eo + r];
+                    }
+                }
+                let rhs = nalgebra::DVector::from_iterator(ne, (0..ne).map(|r| des[r] - f0[eo + r]));
+                if let Ok(sol) = bm.clone().svd(true, true).solve(&rhs, 1e-12) {
+                    for k in 0..nu {
+                        u[k] = sol[k].clamp(p.ulo[k], p.uhi[k]);
                     }
                 }
             }
@@ -547,7 +597,12 @@ mod tests {
 
     #[test]
     fn derivatives_match_finite_differences_all_formulations() {
-        for s in ["quick_satellites.toml", "quick_uw.toml"] {
+        for s in [
+            "quick_satellites.toml",
+            "quick_uw.toml",
+            "two_rigid_bodies.toml",
+            "two_linear_terminal.toml",
+        ] {
             let mut ens = scen(s);
             ens.n = 6;
             let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();

@@ -339,12 +339,16 @@ pub fn schedule(
         // success, halve on failure
         let mut k_take = (ens.n / 100).max(1);
         let gap_ok = |obj: f64| lower_bound.is_some_and(|lb| (obj - lb) <= 1e-5 * obj.abs());
-        while round < 6 && !INTERRUPTED.load(Ordering::SeqCst) && !gap_ok(best_obj) {
+        while round < 6 && !INTERRUPTED.load(Ordering::SeqCst) {
             let Some(xi) = adj.as_ref() else { break };
             let gains = switching::gains(ens, &traj, xi);
+            // with the gap already closed only steps with fewer than m plants driven are
+            // worth filling (an idle step with a positive gain fails certificate C)
+            let closed = gap_ok(best_obj);
             let mut cand: Vec<&switching::SwitchGain> = gains
                 .iter()
                 .filter(|g| g.gain > 1e-9 * best_obj.abs().max(1e-300))
+                .filter(|g| !closed || traj.active(g.t).len() < ens.m)
                 .collect();
             cand.sort_by(|a, b| b.gain.partial_cmp(&a.gain).unwrap_or(std::cmp::Ordering::Equal));
             if cand.is_empty() {

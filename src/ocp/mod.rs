@@ -38,6 +38,20 @@ pub enum Kind {
         /// Control map.
         ctrl: CtrlMap,
     },
+    /// Local vars [Euclidean part of x_t]: objective term sum_k q_k x_k^2 / 2.
+    StateCost {
+        /// Weights q_k.
+        q: Vec<f64>,
+    },
+    /// Local vars [x_N]: the terminal cost of a plant.
+    TerminalCost {
+        /// Plant index.
+        plant: usize,
+        /// The cost.
+        terminal: crate::plant::cost::Terminal,
+    },
+    /// Local vars [some Euclidean components of x_t]: one row sum_k x_k^2 (<= max^2).
+    NormBound,
     /// Local vars [ctrl]: objective term (w *) sum_k r_k u_k^2 / 2.
     Cost {
         /// Control weights r_k.
@@ -85,11 +99,11 @@ pub struct Element {
     pub nrows: usize,
     /// Factor applied to each row.
     pub row_scale: Vec<f64>,
-    /// Local indices that enter nonlinearly.
-    hvars: Vec<usize>,
+    /// Pairs (a, b) of local variables with a nonzero second derivative.
+    hpairs: Vec<(usize, usize)>,
     /// Jacobian value slot per (row, local var).
     jac_slot: Vec<usize>,
-    /// Hessian value slot per pair (a <= b) of hvars.
+    /// Hessian value slot per pair in `hpairs`.
     hess_slot: Vec<usize>,
 }
 
@@ -160,12 +174,18 @@ impl Kind {
                     out[k] = y[nx + nc + k] - f[k];
                 }
             }
+            Kind::StateCost { q } => out[0] = crate::plant::cost::state_cost(q, y),
+            Kind::TerminalCost { plant, terminal } => out[0] = terminal.eval(&models[*plant], y),
+            Kind::NormBound => {
+                let mut s = T::zero();
+                for v in y {
+                    s += *v * *v;
+                }
+                out[0] = s;
+            }
             Kind::Cost { weights, ctrl } => {
                 let nu = weights.len();
-                let mut l = T::zero();
-                for k in 0..nu {
-                    l += y[k] * y[k] * (0.5 * weights[k]);
-                }
+                let l = crate::plant::cost::control_cost(weights, &y[..nu]);
                 out[0] = match ctrl {
                     CtrlMap::Direct => l,
                     CtrlMap::Relaxed => l * y[nu],
@@ -223,7 +243,21 @@ impl Kind {
         }
     }
     fn is_objective(&self) -> bool {
-        matches!(self, Kind::Cost { .. })
+        matches!(
+            self,
+            Kind::Cost { .. } | Kind::StateCost { .. } | Kind::TerminalCost { .. }
+        )
+    }
+    /// Pairs of local nonlinear variables whose second derivative is known to vanish: in a
+    /// dynamics step, two group coordinates of g_t (every model is linear in g_t).
+    fn skip_pair(&self, models: &[Model], a: usize, b: usize) -> bool {
+        match self {
+            Kind::Dynamics { plant, .. } => {
+                let ng = models[*plant].euclid_offset();
+                a < ng && b < ng
+            }
+            _ => false,
+        }
     }
 }
 
@@ -334,8 +368,13 @@ impl Builder {
                 }
             }
             let mut hess_slot = vec![];
+            let mut hpairs = vec![];
             for (ia, &a) in hvars.iter().enumerate() {
                 for &b in &hvars[ia..] {
+                    if kind.skip_pair(&self.models, a, b) {
+                        continue;
+                    }
+                    hpairs.push((a, b));
                     let (ga, gb) = (vars[a], vars[b]);
                     let key = (ga.max(gb), ga.min(gb));
                     let next = hr.len();
@@ -353,7 +392,7 @@ impl Builder {
                 row0,
                 nrows,
                 row_scale,
-                hvars,
+                hpairs,
                 jac_slot,
                 hess_slot,
             });
@@ -510,7 +549,7 @@ impl ipopt::Nlp for ElementNlp {
         v.iter_mut().for_each(|a| *a = 0.0);
         let mut y = [0.0; MAXV];
         for e in &self.elements {
-            if e.hvars.is_empty() {
+            if e.hpairs.is_empty() {
                 continue;
             }
             let weights: Vec<f64> = if e.kind.is_objective() {
@@ -527,22 +566,18 @@ impl ipopt::Nlp for ElementNlp {
             for j in 0..nv {
                 yd[j] = HyperDual64::from_re(y[j]);
             }
-            let mut slot = 0;
-            for (ia, &a) in e.hvars.iter().enumerate() {
-                for &b in &e.hvars[ia..] {
-                    yd[a].eps1 = self.scale[e.vars[a]];
-                    yd[b].eps2 = self.scale[e.vars[b]];
-                    let mut out = [HyperDual64::from_re(0.0); MAXR];
-                    e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
-                    yd[a].eps1 = 0.0;
-                    yd[b].eps2 = 0.0;
-                    let mut s = 0.0;
-                    for (r, w) in weights.iter().enumerate() {
-                        s += w * out[r].eps1eps2;
-                    }
-                    v[e.hess_slot[slot]] += s;
-                    slot += 1;
+            for (slot, &(a, b)) in e.hpairs.iter().enumerate() {
+                yd[a].eps1 = self.scale[e.vars[a]];
+                yd[b].eps2 = self.scale[e.vars[b]];
+                let mut out = [HyperDual64::from_re(0.0); MAXR];
+                e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
+                yd[a].eps1 = 0.0;
+                yd[b].eps2 = 0.0;
+                let mut s = 0.0;
+                for (r, w) in weights.iter().enumerate() {
+                    s += w * out[r].eps1eps2;
                 }
+                v[e.hess_slot[slot]] += s;
             }
         }
     }

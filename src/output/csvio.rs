@@ -9,12 +9,9 @@ use std::path::Path;
 
 /// CSV column names of one plant.
 pub fn plant_columns(p: &crate::scenario::Plant, with_w: bool) -> Vec<String> {
-    let info = p.model.info();
-    let mut c: Vec<String> = ["R11", "R12", "R21", "R22"]
-        .iter()
-        .map(|s| format!("{}.{s}", p.name))
-        .collect();
-    for s in info.group_extra.iter().chain(info.euclid).chain(info.controls) {
+    let md = &p.model;
+    let mut c: Vec<String> = md.group_csv_names().iter().map(|s| format!("{}.{s}", p.name)).collect();
+    for s in md.euclid_names().iter().chain(md.control_names().iter()) {
         c.push(format!("{}.{s}", p.name));
     }
     if with_w {
@@ -51,9 +48,9 @@ pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
         });
         for (i, p) in ens.plants.iter().enumerate() {
             let x = &traj.x[i][t];
-            let (c, s) = (x[0], x[1]);
-            row.extend([fmt(c), fmt(-s), fmt(s), fmt(c)]);
-            for v in &x[2..] {
+            let eo = p.model.euclid_offset();
+            row.extend(p.model.group_to_csv(x).into_iter().map(fmt));
+            for v in &x[eo..] {
                 row.push(fmt(*v));
             }
             for k in 0..p.model.nu() {
@@ -87,7 +84,7 @@ pub fn fmt(v: f64) -> String {
 /// What reading found besides the trajectory.
 #[derive(Debug, Clone, Default)]
 pub struct CsvExtras {
-    /// max over rows and plants of |R^T R - I| and of the SO(2) structure (R12 + R21, R22 - R11).
+    /// max over rows and plants of the group-membership error of the matrices as written.
     pub matrix_drift: f64,
     /// Steps whose `active` column disagrees with the controls.
     pub active_mismatch: Vec<usize>,
@@ -188,28 +185,21 @@ pub fn read(path: &Path, ens: &Ensemble) -> Result<(Trajectory, CsvExtras), Inpu
         let act_txt = rec[find("active").expect("checked")].trim().to_string();
         for (i, p) in ens.plants.iter().enumerate() {
             let c = |s: &str| format!("{}.{s}", p.name);
-            let r11 = get(&c("R11"), false)?.unwrap_or(0.0);
-            let r12 = get(&c("R12"), false)?.unwrap_or(0.0);
-            let r21 = get(&c("R21"), false)?.unwrap_or(0.0);
-            let r22 = get(&c("R22"), false)?.unwrap_or(0.0);
-            let ortho = [
-                r11 * r11 + r21 * r21 - 1.0,
-                r12 * r12 + r22 * r22 - 1.0,
-                r11 * r12 + r21 * r22,
-                r12 + r21,
-                r22 - r11,
-            ];
-            ex.matrix_drift = ortho.iter().fold(ex.matrix_drift, |a, b| a.max(b.abs()));
-            let mut x = vec![r11, r21];
-            let info = p.model.info();
-            for s in info.group_extra.iter().chain(info.euclid) {
-                x.push(get(&c(s), false)?.unwrap_or(0.0));
+            let md = &p.model;
+            let mut gv = vec![];
+            for s in md.group_csv_names() {
+                gv.push(get(&c(&s), false)?.unwrap_or(0.0));
+            }
+            let (mut x, drift) = md.group_from_csv(&gv);
+            ex.matrix_drift = ex.matrix_drift.max(drift);
+            for s in md.euclid_names() {
+                x.push(get(&c(&s), false)?.unwrap_or(0.0));
             }
             tx[i].push(x);
             if t < nn {
                 let mut u = vec![];
-                for s in info.controls {
-                    u.push(get(&c(s), false)?.unwrap_or(0.0));
+                for s in md.control_names() {
+                    u.push(get(&c(&s), false)?.unwrap_or(0.0));
                 }
                 tu[i].push(u);
                 if with_w {

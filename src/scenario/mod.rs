@@ -2,6 +2,7 @@
 //! [`Ensemble`]: plants with models, bounds, boundary conditions and costs, ready for the NLP.
 
 use crate::plant::Model;
+use crate::plant::cost::Terminal;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -61,6 +62,32 @@ impl Default for MultiplexSpec {
 pub struct CostSpec {
     /// Control weight r (scalar, or one per control component): cost sum r u^2 / 2.
     pub control: Option<toml::Value>,
+    /// Running state weights q per Euclidean component: cost sum q x^2 / 2.
+    #[serde(default)]
+    pub state: BTreeMap<String, f64>,
+}
+
+/// `[plant.terminal]`: a terminal cost (Theorem 1 form) on free final components.
+#[derive(Debug, Clone, Deserialize, Serialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct TerminalSpec {
+    /// Targets: Euclidean components, and the group keys (e.g. angle_deg) for the group target.
+    #[serde(default)]
+    pub target: BTreeMap<String, toml::Value>,
+    /// Weights: Euclidean components, and `group` for |log(g_f^{-1} g_N)|^2 / 2.
+    #[serde(default)]
+    pub weight: BTreeMap<String, f64>,
+}
+
+/// `[[plant.norm_bound]]`: |x_S|_2 <= max for t = 1..N-1 (the paper's c(g, x) <= 0 with
+/// c = (|x_S|^2 - max^2) / 2).
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct NormBoundSpec {
+    /// Euclidean components in the norm.
+    pub components: Vec<String>,
+    /// Largest norm.
+    pub max: f64,
 }
 
 /// One `[[plant]]` table.
@@ -69,23 +96,33 @@ pub struct CostSpec {
 pub struct PlantSpec {
     /// Unique name (letters, digits, `_`, `-`), used in CSV columns.
     pub name: String,
-    /// Model name: `satellite` or `uw_vehicle`.
+    /// Model name: `satellite`, `uw_vehicle`, `rigid_body` or `linear`.
     pub model: String,
-    /// Inertia J in F(h pi / J) (default 1, as printed in the paper).
-    pub inertia: Option<f64>,
+    /// Inertia: J in F(h pi / J) for satellite and uw_vehicle (default 1, as printed in the
+    /// paper); for rigid_body a 3x3 matrix or the 3 diagonal entries.
+    pub inertia: Option<toml::Value>,
     /// Mass m (uw_vehicle, default 1).
     pub mass: Option<f64>,
-    /// Initial state: `angle_deg` (or `angle` in rad) and Euclidean components.
-    pub initial: BTreeMap<String, f64>,
+    /// A matrix (linear), rows.
+    pub a: Option<Vec<Vec<f64>>>,
+    /// B matrix (linear), rows.
+    pub b: Option<Vec<Vec<f64>>>,
+    /// Initial state: group keys (`angle_deg`, ...) and Euclidean components.
+    pub initial: BTreeMap<String, toml::Value>,
     /// Final state: the same keys; components left out are free.
     #[serde(default)]
-    pub r#final: BTreeMap<String, f64>,
+    pub r#final: BTreeMap<String, toml::Value>,
     /// Bounds on controls (required) and states (optional), by component name.
     #[serde(default)]
     pub bounds: BTreeMap<String, BoundSpec>,
+    /// Norm bounds on groups of Euclidean components.
+    #[serde(default)]
+    pub norm_bound: Vec<NormBoundSpec>,
     /// Cost weights.
     #[serde(default)]
     pub cost: CostSpec,
+    /// Terminal cost.
+    pub terminal: Option<TerminalSpec>,
 }
 
 /// `[solver]`
@@ -147,12 +184,18 @@ pub struct Plant {
     pub uhi: Vec<f64>,
     /// Control weights r.
     pub r: Vec<f64>,
+    /// Running state weights q (Euclidean components).
+    pub q: Vec<f64>,
+    /// Terminal cost, if any.
+    pub terminal: Option<Terminal>,
+    /// Norm bounds: (Euclidean component indices, max).
+    pub norm_bounds: Vec<(Vec<usize>, f64)>,
 }
 
 impl Plant {
     /// Whether the final group element is fixed.
     pub fn final_group_fixed(&self) -> bool {
-        !self.xf[0].is_nan()
+        self.model.euclid_offset() > 0 && !self.xf[0].is_nan()
     }
     /// Control scale per component: max(|lo|, |hi|).
     pub fn uscale(&self) -> Vec<f64> {
@@ -281,36 +324,7 @@ pub fn validate(spec: ScenarioSpec, path: &Path) -> Result<Ensemble, InputError>
             );
         }
         let at = format!("plant {:?}", p.name);
-        let inertia = finite(path, &format!("{at}.inertia"), p.inertia.unwrap_or(1.0))?;
-        if inertia <= 0.0 {
-            return err(path, &format!("{at}.inertia"), format!("must be > 0, got {inertia}"));
-        }
-        let model = match p.model.as_str() {
-            "satellite" => {
-                if p.mass.is_some() {
-                    return err(
-                        path,
-                        &format!("{at}.mass"),
-                        "the satellite model has no mass (only `inertia`)",
-                    );
-                }
-                Model::Satellite { inertia }
-            }
-            "uw_vehicle" => {
-                let mass = finite(path, &format!("{at}.mass"), p.mass.unwrap_or(1.0))?;
-                if mass <= 0.0 {
-                    return err(path, &format!("{at}.mass"), format!("must be > 0, got {mass}"));
-                }
-                Model::UwVehicle { mass, inertia }
-            }
-            other => {
-                return err(
-                    path,
-                    &format!("{at}.model"),
-                    format!("unknown model {other:?}; valid: satellite, uw_vehicle"),
-                );
-            }
-        };
+        let model = model_of(path, &at, p)?;
         plants.push(plant(path, &at, p, model, h)?);
     }
     Ok(Ensemble {
@@ -329,97 +343,332 @@ pub fn validate(spec: ScenarioSpec, path: &Path) -> Result<Ensemble, InputError>
     })
 }
 
+fn num(path: &Path, key: &str, v: &toml::Value) -> Result<f64, InputError> {
+    let x = match v {
+        toml::Value::Float(f) => *f,
+        toml::Value::Integer(i) => *i as f64,
+        _ => return err(path, key, format!("must be a number, got {v}")),
+    };
+    finite(path, key, x)
+}
+
+fn vec3(path: &Path, key: &str, v: &toml::Value) -> Result<[f64; 3], InputError> {
+    match v {
+        toml::Value::Array(a) if a.len() == 3 => {
+            Ok([num(path, key, &a[0])?, num(path, key, &a[1])?, num(path, key, &a[2])?])
+        }
+        _ => err(path, key, format!("must be a list of 3 numbers, got {v}")),
+    }
+}
+
+fn model_of(path: &Path, at: &str, p: &PlantSpec) -> Result<Model, InputError> {
+    let scalar_inertia = |p: &PlantSpec| -> Result<f64, InputError> {
+        let j = match &p.inertia {
+            None => 1.0,
+            Some(v) => num(path, &format!("{at}.inertia"), v)?,
+        };
+        if j <= 0.0 {
+            return err(path, &format!("{at}.inertia"), format!("must be > 0, got {j}"));
+        }
+        Ok(j)
+    };
+    let forbid = |what: &str, present: bool| -> Result<(), InputError> {
+        if present {
+            err(
+                path,
+                &format!("{at}.{what}"),
+                format!("the {} model has no parameter `{what}`", p.model),
+            )
+        } else {
+            Ok(())
+        }
+    };
+    match p.model.as_str() {
+        "satellite" => {
+            forbid("mass", p.mass.is_some())?;
+            forbid("a", p.a.is_some())?;
+            forbid("b", p.b.is_some())?;
+            Ok(Model::Satellite {
+                inertia: scalar_inertia(p)?,
+            })
+        }
+        "uw_vehicle" => {
+            forbid("a", p.a.is_some())?;
+            forbid("b", p.b.is_some())?;
+            let mass = finite(path, &format!("{at}.mass"), p.mass.unwrap_or(1.0))?;
+            if mass <= 0.0 {
+                return err(path, &format!("{at}.mass"), format!("must be > 0, got {mass}"));
+            }
+            Ok(Model::UwVehicle {
+                mass,
+                inertia: scalar_inertia(p)?,
+            })
+        }
+        "rigid_body" => {
+            forbid("mass", p.mass.is_some())?;
+            forbid("a", p.a.is_some())?;
+            forbid("b", p.b.is_some())?;
+            let key = format!("{at}.inertia");
+            let j = match &p.inertia {
+                None => {
+                    return err(
+                        path,
+                        &key,
+                        "missing: a rigid body needs its inertia matrix ([[..],[..],[..]] or [Jx, Jy, Jz])",
+                    );
+                }
+                Some(toml::Value::Array(rows)) if rows.len() == 3 && rows.iter().all(|r| r.is_array()) => {
+                    let mut m = nalgebra::Matrix3::zeros();
+                    for (i, r) in rows.iter().enumerate() {
+                        let v = vec3(path, &format!("{key}[{i}]"), r)?;
+                        for k in 0..3 {
+                            m[(i, k)] = v[k];
+                        }
+                    }
+                    m
+                }
+                Some(v) => {
+                    let d = vec3(path, &key, v)?;
+                    nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(d[0], d[1], d[2]))
+                }
+            };
+            if (j - j.transpose()).amax() > 1e-12 * j.amax() {
+                return err(path, &key, "must be symmetric");
+            }
+            let ev = j.symmetric_eigenvalues();
+            if ev.min() <= 0.0 {
+                return err(
+                    path,
+                    &key,
+                    format!("must be positive definite (eigenvalues {:?})", ev.as_slice()),
+                );
+            }
+            let ji = j
+                .try_inverse()
+                .ok_or_else(|| InputError(format!("{}: `{key}`: singular", path.display())))?;
+            let rm = |m: &nalgebra::Matrix3<f64>| {
+                let mut a = [0.0; 9];
+                for i in 0..3 {
+                    for k in 0..3 {
+                        a[3 * i + k] = m[(i, k)];
+                    }
+                }
+                a
+            };
+            Ok(Model::RigidBody {
+                inertia: rm(&j),
+                inertia_inv: rm(&ji),
+            })
+        }
+        "linear" => {
+            forbid("mass", p.mass.is_some())?;
+            forbid("inertia", p.inertia.is_some())?;
+            let a = p.a.as_ref().ok_or_else(|| {
+                InputError(format!(
+                    "{}: `{at}.a`: missing: the linear model needs A (n x n rows)",
+                    path.display()
+                ))
+            })?;
+            let b = p.b.as_ref().ok_or_else(|| {
+                InputError(format!(
+                    "{}: `{at}.b`: missing: the linear model needs B (n x m rows)",
+                    path.display()
+                ))
+            })?;
+            let n = a.len();
+            if n == 0 || a.iter().any(|r| r.len() != n) {
+                return err(
+                    path,
+                    &format!("{at}.a"),
+                    format!(
+                        "must be square (n x n) with n >= 1; got {} rows of lengths {:?}",
+                        n,
+                        a.iter().map(|r| r.len()).collect::<Vec<_>>()
+                    ),
+                );
+            }
+            if b.len() != n {
+                return err(
+                    path,
+                    &format!("{at}.b"),
+                    format!("must have n = {n} rows (as A), got {}", b.len()),
+                );
+            }
+            let m = b.first().map(|r| r.len()).unwrap_or(0);
+            if m == 0 || b.iter().any(|r| r.len() != m) {
+                return err(path, &format!("{at}.b"), "rows must all have the same length m >= 1");
+            }
+            if n > 12 || m > 12 {
+                return err(
+                    path,
+                    &format!("{at}.a"),
+                    "at most 12 states and 12 controls per linear plant",
+                );
+            }
+            for (k, v) in a.iter().flatten().chain(b.iter().flatten()).enumerate() {
+                if !v.is_finite() {
+                    return err(
+                        path,
+                        &format!("{at}.{}", if k < n * n { "a" } else { "b" }),
+                        format!("entries must be finite, got {v}"),
+                    );
+                }
+            }
+            Ok(Model::Linear {
+                n,
+                m,
+                a: a.iter().flatten().copied().collect(),
+                b: b.iter().flatten().copied().collect(),
+            })
+        }
+        other => err(
+            path,
+            &format!("{at}.model"),
+            format!("unknown model {other:?}; valid: satellite, uw_vehicle, rigid_body, linear"),
+        ),
+    }
+}
+
+/// Group keys a model accepts in initial/final/target tables.
+fn group_keys(model: &Model) -> Vec<&'static str> {
+    use crate::plant::GroupKind::*;
+    match model.group() {
+        Trivial => vec![],
+        So2 => vec!["angle_deg", "angle"],
+        Se2 => vec!["angle_deg", "angle", "x1", "x2"],
+        So3 => vec!["angle_deg", "angle", "axis", "rotation_vector"],
+    }
+}
+
+/// Parse the group part of a boundary-condition table: None when no group key is given.
+fn group_of(
+    path: &Path,
+    key: &str,
+    model: &Model,
+    tbl: &BTreeMap<String, toml::Value>,
+) -> Result<Option<Vec<f64>>, InputError> {
+    use crate::plant::GroupKind::*;
+    let has = |k: &str| tbl.contains_key(k);
+    let gk = group_keys(model);
+    if !gk.iter().any(|k| has(k)) {
+        return Ok(None);
+    }
+    if has("angle") && has("angle_deg") {
+        return err(path, key, "give `angle` (rad) or `angle_deg`, not both");
+    }
+    let angle = match (tbl.get("angle"), tbl.get("angle_deg")) {
+        (Some(v), _) => Some(num(path, &format!("{key}.angle"), v)?),
+        (_, Some(v)) => Some(num(path, &format!("{key}.angle_deg"), v)?.to_radians()),
+        _ => None,
+    };
+    match model.group() {
+        Trivial => Ok(None),
+        So2 => Ok(Some(
+            model.group_coords_from_vector(&[angle.unwrap_or(0.0)], [0.0, 0.0]),
+        )),
+        Se2 => {
+            let (Some(a), Some(x1), Some(x2)) = (angle, tbl.get("x1"), tbl.get("x2")) else {
+                return err(
+                    path,
+                    key,
+                    "the group state (R, x) in SE(2) is fixed as a whole: give angle_deg (or angle), x1 and x2, or none of them",
+                );
+            };
+            let pos = [
+                num(path, &format!("{key}.x1"), x1)?,
+                num(path, &format!("{key}.x2"), x2)?,
+            ];
+            Ok(Some(model.group_coords_from_vector(&[a], pos)))
+        }
+        So3 => {
+            let w = if let Some(rv) = tbl.get("rotation_vector") {
+                if angle.is_some() || has("axis") {
+                    return err(path, key, "give `rotation_vector` or `angle_deg` with `axis`, not both");
+                }
+                vec3(path, &format!("{key}.rotation_vector"), rv)?
+            } else {
+                let Some(a) = angle else {
+                    return err(path, key, "`axis` needs `angle_deg` (or `angle`)");
+                };
+                let ax = match tbl.get("axis") {
+                    Some(v) => vec3(path, &format!("{key}.axis"), v)?,
+                    None => [0.0, 0.0, 1.0],
+                };
+                let n = (ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2]).sqrt();
+                if n == 0.0 {
+                    return err(path, &format!("{key}.axis"), "must be a nonzero vector");
+                }
+                [ax[0] / n * a, ax[1] / n * a, ax[2] / n * a]
+            };
+            Ok(Some(model.group_coords_from_vector(&w, [0.0, 0.0])))
+        }
+    }
+}
+
 fn plant(path: &Path, at: &str, p: &PlantSpec, model: Model, h: f64) -> Result<Plant, InputError> {
-    let info = model.info();
     let nx = model.nx();
     let eoff = model.euclid_offset();
-    let state_names = model.state_names();
-    let mut allowed_state: Vec<String> = vec!["angle_deg".into(), "angle".into()];
-    allowed_state.extend(state_names[2..].iter().map(|s| s.to_string()));
-    // boundary conditions
-    let read_bc = |tbl: &BTreeMap<String, f64>, which: &str, all: bool| -> Result<Vec<f64>, InputError> {
-        for (k, v) in tbl {
+    let euclid = model.euclid_names();
+    let controls = model.control_names();
+    let gk = group_keys(&model);
+    let mut allowed_state: Vec<String> = gk.iter().map(|s| s.to_string()).collect();
+    allowed_state.extend(euclid.iter().cloned());
+    let read_bc = |tbl: &BTreeMap<String, toml::Value>, which: &str| -> Result<Vec<f64>, InputError> {
+        for k in tbl.keys() {
             if !allowed_state.contains(k) {
                 return err(
                     path,
                     &format!("{at}.{which}.{k}"),
                     format!(
                         "unknown state component; valid for {}: {}",
-                        info.name,
+                        model.name(),
                         allowed_state.join(", ")
                     ),
                 );
             }
-            finite(path, &format!("{at}.{which}.{k}"), *v)?;
         }
-        if tbl.contains_key("angle") && tbl.contains_key("angle_deg") {
-            return err(
-                path,
-                &format!("{at}.{which}"),
-                "give `angle` (rad) or `angle_deg`, not both",
-            );
-        }
-        let angle = tbl
-            .get("angle")
-            .copied()
-            .or(tbl.get("angle_deg").map(|d| d.to_radians()));
         let mut x = vec![f64::NAN; nx];
-        let group_keys: Vec<&str> = info.group_extra.to_vec();
-        let have_group = angle.is_some() as usize + group_keys.iter().filter(|k| tbl.contains_key(**k)).count();
-        if have_group > 0 && have_group < 1 + group_keys.len() {
-            return err(
-                path,
-                &format!("{at}.{which}"),
-                format!(
-                    "the group state is fixed as a whole: give angle_deg (or angle){} or none of them",
-                    group_keys.iter().map(|k| format!(", {k}")).collect::<String>()
-                ),
-            );
+        if let Some(g) = group_of(path, &format!("{at}.{which}"), &model, tbl)? {
+            x[..eoff].copy_from_slice(&g);
         }
-        if let Some(a) = angle {
-            let pos = [
-                tbl.get("x1").copied().unwrap_or(0.0),
-                tbl.get("x2").copied().unwrap_or(0.0),
-            ];
-            let g = model.group_coords(a, pos);
-            x[..g.len()].copy_from_slice(&g);
-        }
-        for (k, name) in state_names.iter().enumerate().skip(eoff) {
-            if let Some(v) = tbl.get(*name) {
-                x[k] = *v;
-            }
-        }
-        if all {
-            let missing: Vec<&str> = allowed_state
-                .iter()
-                .map(|s| s.as_str())
-                .filter(|k| *k != "angle" && *k != "angle_deg")
-                .filter(|k| !tbl.contains_key(*k))
-                .collect();
-            if angle.is_none() || !missing.is_empty() {
-                let mut miss: Vec<&str> = vec![];
-                if angle.is_none() {
-                    miss.push("angle_deg");
-                }
-                miss.extend(missing);
-                return err(
-                    path,
-                    &format!("{at}.{which}"),
-                    format!("the initial state must be complete; missing: {}", miss.join(", ")),
-                );
+        for (k, name) in euclid.iter().enumerate() {
+            if let Some(v) = tbl.get(name) {
+                x[eoff + k] = num(path, &format!("{at}.{which}.{name}"), v)?;
             }
         }
         Ok(x)
     };
-    let x0 = read_bc(&p.initial, "initial", true)?;
-    let xf = read_bc(&p.r#final, "final", false)?;
+    let x0 = read_bc(&p.initial, "initial")?;
+    let missing: Vec<String> = model
+        .state_names()
+        .iter()
+        .zip(&x0)
+        .filter(|(_, v)| v.is_nan())
+        .map(|(n, _)| n.clone())
+        .collect();
+    if !missing.is_empty() {
+        let mut miss: Vec<String> = vec![];
+        if eoff > 0 && x0[0].is_nan() {
+            miss.push(gk[0].into());
+            if model.group() == crate::plant::GroupKind::Se2 {
+                miss.extend(["x1".to_string(), "x2".into()]);
+            }
+        }
+        miss.extend(missing.into_iter().filter(|n| euclid.contains(n)));
+        return err(
+            path,
+            &format!("{at}.initial"),
+            format!("the initial state must be complete; missing: {}", miss.join(", ")),
+        );
+    }
+    let xf = read_bc(&p.r#final, "final")?;
     // bounds
     let mut ulo = vec![f64::NAN; model.nu()];
     let mut uhi = vec![f64::NAN; model.nu()];
     let mut xlo = vec![f64::NEG_INFINITY; nx];
     let mut xhi = vec![f64::INFINITY; nx];
-    let mut valid: Vec<&str> = info.controls.to_vec();
-    valid.extend(state_names[2..].iter());
+    let mut valid: Vec<String> = controls.clone();
+    valid.extend(euclid.iter().cloned());
     for (k, b) in &p.bounds {
         let key = format!("{at}.bounds.{k}");
         let (lo, hi) = match b {
@@ -442,7 +691,7 @@ fn plant(path: &Path, at: &str, p: &PlantSpec, model: Model, h: f64) -> Result<P
                 (a, c)
             }
         };
-        if let Some(i) = info.controls.iter().position(|c| c == k) {
+        if let Some(i) = controls.iter().position(|c| c == k) {
             if lo > 0.0 || hi < 0.0 {
                 return err(
                     path,
@@ -452,18 +701,18 @@ fn plant(path: &Path, at: &str, p: &PlantSpec, model: Model, h: f64) -> Result<P
             }
             ulo[i] = lo;
             uhi[i] = hi;
-        } else if let Some(i) = state_names.iter().position(|c| c == k).filter(|&i| i >= 2) {
-            xlo[i] = lo;
-            xhi[i] = hi;
+        } else if let Some(i) = euclid.iter().position(|c| c == k) {
+            xlo[eoff + i] = lo;
+            xhi[eoff + i] = hi;
         } else {
             return err(
                 path,
                 &key,
-                format!("unknown component; valid for {}: {}", info.name, valid.join(", ")),
+                format!("unknown component; valid for {}: {}", model.name(), valid.join(", ")),
             );
         }
     }
-    for (i, c) in info.controls.iter().enumerate() {
+    for (i, c) in controls.iter().enumerate() {
         if ulo[i].is_nan() {
             return err(
                 path,
@@ -472,31 +721,98 @@ fn plant(path: &Path, at: &str, p: &PlantSpec, model: Model, h: f64) -> Result<P
             );
         }
     }
-    // F(pi) needs h |pi| / J < 1 everywhere: demand it from the bounds (paper: square root in F)
-    let ip = eoff; // pi is the first Euclidean component in both models
-    let j = model.inertia();
-    let pimax = xlo[ip].abs().max(xhi[ip].abs());
-    if !pimax.is_finite() {
-        return err(
-            path,
-            &format!("{at}.bounds.pi"),
-            format!(
-                "missing: F(pi) needs h*|pi|/J < 1, so pi needs a bound below J/h = {}",
-                j / h
-            ),
-        );
+    // norm bounds
+    let mut norm_bounds = vec![];
+    for (j, nb) in p.norm_bound.iter().enumerate() {
+        let key = format!("{at}.norm_bound[{j}]");
+        let mx = finite(path, &format!("{key}.max"), nb.max)?;
+        if mx <= 0.0 {
+            return err(path, &format!("{key}.max"), format!("must be > 0, got {mx}"));
+        }
+        let mut idx = vec![];
+        for c in &nb.components {
+            match euclid.iter().position(|e| e == c) {
+                Some(i) if !idx.contains(&i) => idx.push(i),
+                Some(_) => return err(path, &format!("{key}.components"), format!("{c:?} appears twice")),
+                None => {
+                    return err(
+                        path,
+                        &format!("{key}.components"),
+                        format!("unknown component {c:?}; valid: {}", euclid.join(", ")),
+                    );
+                }
+            }
+        }
+        if idx.is_empty() {
+            return err(path, &format!("{key}.components"), "needs at least one component");
+        }
+        norm_bounds.push((idx, mx));
     }
-    if h * pimax / j >= 1.0 {
-        return err(
-            path,
-            &format!("{at}.bounds.pi"),
-            format!(
-                "h*pi_max/J = {} must be < 1 (square root in F); lower the bound below {} or the step",
-                h * pimax / j,
-                j / h
-            ),
-        );
+    // F needs h |pi| / J < 1 (satellite, vehicle: square root in F); the LGVI's implicit
+    // equation needs h |Pi| small against the inertia (rigid body)
+    match &model {
+        Model::Satellite { inertia } | Model::UwVehicle { inertia, .. } => {
+            let ip = eoff;
+            let pimax = xlo[ip].abs().max(xhi[ip].abs());
+            if !pimax.is_finite() {
+                return err(
+                    path,
+                    &format!("{at}.bounds.pi"),
+                    format!(
+                        "missing: F(pi) needs h*|pi|/J < 1, so pi needs a bound below J/h = {}",
+                        inertia / h
+                    ),
+                );
+            }
+            if h * pimax / inertia >= 1.0 {
+                return err(
+                    path,
+                    &format!("{at}.bounds.pi"),
+                    format!(
+                        "h*pi_max/J = {} must be < 1 (square root in F); lower the bound below {} or the step",
+                        h * pimax / inertia,
+                        inertia / h
+                    ),
+                );
+            }
+            if (h * x0[ip] / inertia).abs() >= 1.0 {
+                return err(path, &format!("{at}.initial.pi"), "h*|pi|/J must be < 1");
+            }
+        }
+        Model::RigidBody { inertia, .. } => {
+            let box_norm: f64 = (0..3)
+                .map(|k| xlo[eoff + k].abs().max(xhi[eoff + k].abs()).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            let nb = norm_bounds
+                .iter()
+                .filter(|(i, _)| i.len() == 3)
+                .map(|(_, m)| *m)
+                .fold(f64::INFINITY, f64::min);
+            let pmax = box_norm.min(nb);
+            let jm = nalgebra::Matrix3::from_row_slice(inertia);
+            let lmin = jm.symmetric_eigenvalues().min();
+            if !pmax.is_finite() {
+                return err(
+                    path,
+                    &format!("{at}.bounds"),
+                    "the rigid body needs bounds on pi1, pi2, pi3 (or a norm_bound on all three): the LGVI step needs h*|Pi| small against the inertia",
+                );
+            }
+            if h * pmax / lmin >= 0.5 {
+                return err(
+                    path,
+                    &format!("{at}.bounds"),
+                    format!(
+                        "h*|Pi|_max/lambda_min(J) = {} must be < 0.5 for the LGVI step to be well defined; lower the momentum bounds or the step",
+                        h * pmax / lmin
+                    ),
+                );
+            }
+        }
+        Model::Linear { .. } => {}
     }
+    let state_names = model.state_names();
     for (which, x) in [("initial", &x0), ("final", &xf)] {
         for k in eoff..nx {
             if !x[k].is_nan() && (x[k] < xlo[k] - 1e-12 || x[k] > xhi[k] + 1e-12) {
@@ -506,23 +822,32 @@ fn plant(path: &Path, at: &str, p: &PlantSpec, model: Model, h: f64) -> Result<P
                     format!("{} lies outside its bound [{}, {}]", x[k], xlo[k], xhi[k]),
                 );
             }
-            if which == "initial" && (h * x[ip] / j).abs() >= 1.0 {
-                return err(path, &format!("{at}.initial.pi"), "h*|pi|/J must be < 1");
+        }
+        if which == "final" || x.iter().all(|v| !v.is_nan()) {
+            for (idx, mx) in &norm_bounds {
+                if idx.iter().all(|i| !x[eoff + i].is_nan()) {
+                    let n: f64 = idx.iter().map(|i| x[eoff + i].powi(2)).sum::<f64>().sqrt();
+                    if n > mx + 1e-12 {
+                        return err(
+                            path,
+                            &format!("{at}.{which}"),
+                            format!(
+                                "norm {n} of {:?} exceeds its norm_bound {mx}",
+                                idx.iter().map(|i| euclid[*i].as_str()).collect::<Vec<_>>()
+                            ),
+                        );
+                    }
+                }
             }
         }
     }
+    let key = format!("{at}.cost.control");
     let r = match &p.cost.control {
         None => vec![1.0; model.nu()],
         Some(v) => {
-            let key = format!("{at}.cost.control");
             let vals: Vec<f64> = match v {
-                toml::Value::Float(f) => vec![*f; model.nu()],
-                toml::Value::Integer(i) => vec![*i as f64; model.nu()],
-                toml::Value::Array(a) => a
-                    .iter()
-                    .map(|e| e.as_float().or(e.as_integer().map(|i| i as f64)))
-                    .collect::<Option<Vec<f64>>>()
-                    .ok_or_else(|| InputError(format!("{}: `{key}`: must be numbers", path.display())))?,
+                toml::Value::Float(_) | toml::Value::Integer(_) => vec![num(path, &key, v)?; model.nu()],
+                toml::Value::Array(a) => a.iter().map(|e| num(path, &key, e)).collect::<Result<Vec<f64>, _>>()?,
                 _ => return err(path, &key, "must be a number or a list of numbers"),
             };
             if vals.len() != model.nu() {
@@ -532,17 +857,113 @@ fn plant(path: &Path, at: &str, p: &PlantSpec, model: Model, h: f64) -> Result<P
                     format!(
                         "needs {} weights ({}), got {}",
                         model.nu(),
-                        info.controls.join(", "),
+                        controls.join(", "),
                         vals.len()
                     ),
                 );
             }
             for w in &vals {
-                if !w.is_finite() || *w <= 0.0 {
-                    return err(path, &key, format!("weights must be finite and > 0, got {w}"));
+                if *w <= 0.0 {
+                    return err(path, &key, format!("weights must be > 0, got {w}"));
                 }
             }
             vals
+        }
+    };
+    let mut q = vec![0.0; model.ne()];
+    for (k, w) in &p.cost.state {
+        let key = format!("{at}.cost.state.{k}");
+        let Some(i) = euclid.iter().position(|e| e == k) else {
+            return err(
+                path,
+                &key,
+                format!("unknown Euclidean component; valid: {}", euclid.join(", ")),
+            );
+        };
+        let w = finite(path, &key, *w)?;
+        if w < 0.0 {
+            return err(path, &key, format!("weights must be >= 0, got {w}"));
+        }
+        q[i] = w;
+    }
+    let terminal = match &p.terminal {
+        None => None,
+        Some(ts) => {
+            let tk = format!("{at}.terminal");
+            let mut weights = vec![0.0; model.ne()];
+            let mut target = vec![0.0; model.ne()];
+            let mut group_weight = 0.0;
+            for (k, w) in &ts.weight {
+                let w = finite(path, &format!("{tk}.weight.{k}"), *w)?;
+                if w < 0.0 {
+                    return err(
+                        path,
+                        &format!("{tk}.weight.{k}"),
+                        format!("weights must be >= 0, got {w}"),
+                    );
+                }
+                if k == "group" && eoff > 0 {
+                    group_weight = w;
+                } else if let Some(i) = euclid.iter().position(|e| e == k) {
+                    if !xf[eoff + i].is_nan() {
+                        return err(
+                            path,
+                            &format!("{tk}.weight.{k}"),
+                            "this component is fixed in [plant.final]; a terminal cost applies to free components only",
+                        );
+                    }
+                    weights[i] = w;
+                } else {
+                    return err(
+                        path,
+                        &format!("{tk}.weight.{k}"),
+                        format!(
+                            "unknown; valid: {}{}",
+                            euclid.join(", "),
+                            if eoff > 0 { ", group" } else { "" }
+                        ),
+                    );
+                }
+            }
+            for k in ts.target.keys() {
+                if !allowed_state.contains(k) {
+                    return err(
+                        path,
+                        &format!("{tk}.target.{k}"),
+                        format!("unknown state component; valid: {}", allowed_state.join(", ")),
+                    );
+                }
+            }
+            for (i, e) in euclid.iter().enumerate() {
+                if let Some(v) = ts.target.get(e) {
+                    target[i] = num(path, &format!("{tk}.target.{e}"), v)?;
+                }
+            }
+            let group_target = match group_of(path, &format!("{tk}.target"), &model, &ts.target)? {
+                Some(g) => g,
+                None if group_weight > 0.0 => {
+                    return err(
+                        path,
+                        &format!("{tk}.target"),
+                        format!("a group weight needs a group target ({})", gk.join(", ")),
+                    );
+                }
+                None => vec![],
+            };
+            if group_weight > 0.0 && !xf[0].is_nan() {
+                return err(
+                    path,
+                    &format!("{tk}.weight.group"),
+                    "the final group state is fixed in [plant.final]; drop one of them",
+                );
+            }
+            let t = Terminal {
+                weights,
+                target,
+                group_weight,
+                group_target,
+            };
+            t.is_active().then_some(t)
         }
     };
     Ok(Plant {
@@ -555,6 +976,9 @@ fn plant(path: &Path, at: &str, p: &PlantSpec, model: Model, h: f64) -> Result<P
         ulo,
         uhi,
         r,
+        q,
+        terminal,
+        norm_bounds,
     })
 }
 

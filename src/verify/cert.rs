@@ -132,6 +132,7 @@ struct Lsq {
     // per row: (y index, coefficient)
     rows: Vec<Vec<(usize, f64)>>,
     ylo: Vec<f64>,
+    yhi: Vec<f64>,
     eps: f64,
 }
 
@@ -145,7 +146,9 @@ impl Nlp for Lsq {
     fn var_bounds(&self) -> (Vec<f64>, Vec<f64>) {
         let mut lo = self.ylo.clone();
         lo.extend(std::iter::repeat_n(-1e20, self.nr));
-        (lo, vec![1e20; self.ny + self.nr])
+        let mut hi = self.yhi.clone();
+        hi.extend(std::iter::repeat_n(1e20, self.nr));
+        (lo, hi)
     }
     fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
         (self.rhs.clone(), self.rhs.clone())
@@ -270,7 +273,23 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
     let mut rows = vec![];
     let mut rhs = vec![];
     let mut row_var = vec![];
+    // constraint multipliers: free for equalities; for inequality rows (norm bounds) >= 0
+    // where the row is at its upper bound (Ipopt's sign convention), fixed at 0 elsewhere
     let mut ylo = vec![-1e20; m];
+    let mut yhi = vec![1e20; m];
+    {
+        let (gl, gu) = b.nlp.con_bounds();
+        let mut gv = vec![0.0; m];
+        b.nlp.g(&x, &mut gv);
+        for r in 0..m {
+            if gl[r] < gu[r] {
+                let at_hi = gu[r] < 1e19 && (gv[r] - gu[r]).abs() <= ACTIVE_TOL * gu[r].abs().max(1.0);
+                let at_lo = gl[r] > -1e19 && (gv[r] - gl[r]).abs() <= ACTIVE_TOL * gl[r].abs().max(1.0);
+                ylo[r] = if at_lo { -1e20 } else { 0.0 };
+                yhi[r] = if at_hi { 1e20 } else { 0.0 };
+            }
+        }
+    }
     let mut bmult: Vec<(usize, f64)> = vec![]; // (var, sign)
     for k in 0..n {
         let included = match tg[k] {
@@ -295,11 +314,13 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
             row.push((m + bmult.len(), -1.0));
             bmult.push((k, -1.0));
             ylo.push(0.0);
+            yhi.push(1e20);
         }
         if act(hi) {
             row.push((m + bmult.len(), 1.0));
             bmult.push((k, 1.0));
             ylo.push(0.0);
+            yhi.push(1e20);
         }
         rows.push(row);
         rhs.push(-grad[k]);
@@ -312,6 +333,7 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
         rhs,
         rows,
         ylo,
+        yhi,
         eps: 1e-12,
     };
     let y0 = vec![0.0; ny + lsq.nr];
@@ -445,12 +467,12 @@ fn where_of(ens: &Ensemble, t: Tag) -> Where {
         Tag::Group { plant, t, k } | Tag::Euclid { plant, t, k } => Where {
             step: t,
             plant: ens.plants[plant].name.clone(),
-            component: ens.plants[plant].model.state_names()[k].into(),
+            component: ens.plants[plant].model.state_names()[k].clone(),
         },
         Tag::Control { plant, t, k } => Where {
             step: t,
             plant: ens.plants[plant].name.clone(),
-            component: ens.plants[plant].model.info().controls[k].into(),
+            component: ens.plants[plant].model.control_names()[k].clone(),
         },
         Tag::Z { t, k } => Where {
             step: t,
@@ -464,8 +486,6 @@ fn where_of(ens: &Ensemble, t: Tag) -> Where {
 /// left-trivialized covector of the group rows (phi_t = log(g_t^{-1} g_{t+1})), mu from the
 /// bound multipliers (paper's sign convention, c = (x^2 - x_max^2)/2).
 fn adjoints(ens: &Ensemble, traj: &Trajectory, b: &Built, y: &[f64], bmult: &[(usize, f64)]) -> Adjoints {
-    use crate::lie::{LieGroup, Se2, So2};
-    use nalgebra::{DMatrix, DVector};
     let os = b.nlp.obj_scale;
     let mut theta = vec![];
     let mut xi = vec![];
@@ -487,36 +507,7 @@ fn adjoints(ens: &Ensemble, traj: &Trajectory, b: &Built, y: &[f64], bmult: &[(u
             xi_i.push(lam[eo..].to_vec());
             lam_i.push(lam.clone());
             let xn = &traj.x[i][t + 1];
-            let (c, sn) = (xn[0], xn[1]);
-            let mut mut_ = vec![lam[0] * -sn + lam[1] * c];
-            if eo == 4 {
-                // R_{t+1}^T lambda_p
-                mut_.push(c * lam[2] + sn * lam[3]);
-                mut_.push(-sn * lam[2] + c * lam[3]);
-            }
-            let g = |x: &[f64]| {
-                let mut m = DMatrix::identity(3, 3);
-                m[(0, 0)] = x[0];
-                m[(0, 1)] = -x[1];
-                m[(1, 0)] = x[1];
-                m[(1, 1)] = x[0];
-                if eo == 4 {
-                    m[(0, 2)] = x[2];
-                    m[(1, 2)] = x[3];
-                }
-                m
-            };
-            let th = if eo == 4 {
-                let rel = Se2::inverse(&g(&traj.x[i][t])) * g(xn);
-                let phi = Se2::log(&rel);
-                (Se2::dexp(&phi).transpose() * DVector::from_vec(mut_))
-                    .as_slice()
-                    .to_vec()
-            } else {
-                let _ = So2::DIM;
-                mut_
-            };
-            th_i.push(th);
+            th_i.push(theta_of(&p.model, &traj.x[i][t], xn, &lam));
         }
         let mut mu_i = vec![];
         for t in 0..=ens.n {
@@ -537,6 +528,44 @@ fn adjoints(ens: &Ensemble, traj: &Trajectory, b: &Built, y: &[f64], bmult: &[(u
         lambda.push(lam_i);
     }
     Adjoints { theta, xi, mu, lambda }
+}
+
+/// theta_t = dexp(phi_t)^T mu_t: mu_t is the left-trivialized covector of the group rows
+/// (<lambda, d g_{t+1}> for d g_{t+1} = g_{t+1} eta^), phi_t = log(g_t^{-1} g_{t+1}).
+fn theta_of(md: &crate::plant::Model, x: &[f64], xn: &[f64], lam: &[f64]) -> Vec<f64> {
+    use crate::lie::{LieGroup, Se2, So3};
+    use crate::plant::GroupKind;
+    use nalgebra::{DMatrix, DVector, Matrix3};
+    match md.group() {
+        GroupKind::Trivial => vec![],
+        GroupKind::So2 => vec![lam[0] * -xn[1] + lam[1] * xn[0]],
+        GroupKind::Se2 => {
+            let (c, sn) = (xn[0], xn[1]);
+            let mu = DVector::from_vec(vec![
+                lam[0] * -sn + lam[1] * c,
+                c * lam[2] + sn * lam[3],
+                -sn * lam[2] + c * lam[3],
+            ]);
+            let g = |x: &[f64]| DMatrix::from_row_slice(3, 3, &[x[0], -x[1], x[2], x[1], x[0], x[3], 0.0, 0.0, 1.0]);
+            let phi = Se2::log(&(Se2::inverse(&g(x)) * g(xn)));
+            (Se2::dexp(&phi).transpose() * mu).as_slice().to_vec()
+        }
+        GroupKind::So3 => {
+            let r1 = Matrix3::from_row_slice(&xn[..9]);
+            let l = Matrix3::from_row_slice(&lam[..9]);
+            let mut mu = DVector::zeros(3);
+            for k in 0..3 {
+                let mut e = nalgebra::Vector3::zeros();
+                e[k] = 1.0;
+                let eh = Matrix3::new(0.0, -e[2], e[1], e[2], 0.0, -e[0], -e[1], e[0], 0.0);
+                mu[k] = (l.component_mul(&(r1 * eh))).sum();
+            }
+            let r0 = Matrix3::from_row_slice(&x[..9]);
+            let rel = r0.transpose() * r1;
+            let phi = So3::log(&DMatrix::from_iterator(3, 3, rel.iter().copied()));
+            (So3::dexp(&phi).transpose() * mu).as_slice().to_vec()
+        }
+    }
 }
 
 /// Certificate B: max over steps of |D_u <chi, z(U_t)>| for chi = (1, 1)/sqrt 2, nu = 0 and

@@ -234,10 +234,10 @@ impl Report {
             for k in 0..gd {
                 head.push(format!("{}.theta{}", p.name, k + 1));
             }
-            for e in p.model.info().euclid {
+            for e in p.model.euclid_names() {
                 head.push(format!("{}.xi_{e}", p.name));
             }
-            for e in p.model.info().euclid {
+            for e in p.model.euclid_names() {
                 head.push(format!("{}.mu_{e}", p.name));
             }
         }

@@ -46,7 +46,7 @@ pub struct Primal {
     pub steps_over_m: usize,
     /// sum_t z(U_t) with the paper's z on physical controls.
     pub z_sum: [f64; 2],
-    /// Cost recomputed: sum_t sum_i r u^2 / 2.
+    /// Cost recomputed: running costs sum_t sum_i (r u^2 + q x^2) / 2, plus terminal costs.
     pub cost: f64,
     /// Number of schedule changes.
     pub switches: usize,
@@ -101,8 +101,7 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
         let mut nxt = vec![0.0; nx];
         for t in 0..=nn {
             let x = &traj.x[i][t];
-            let (c, s) = (x[0], x[1]);
-            drift = drift.max((c * c + s * s - 1.0).abs());
+            drift = drift.max(md.group_drift(x));
             if t < nn {
                 md.step(ens.h, x, &traj.u[i][t], &mut nxt);
                 for k in 0..nx {
@@ -112,19 +111,35 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
                         dynw = Where {
                             step: t,
                             plant: p.name.clone(),
-                            component: names[k].into(),
+                            component: names[k].clone(),
                         };
                     }
                 }
+                cost += crate::plant::cost::control_cost(&p.r, &traj.u[i][t])
+                    + crate::plant::cost::state_cost(&p.q, &x[md.euclid_offset()..]);
                 for (k, u) in traj.u[i][t].iter().enumerate() {
                     cbv = cbv.max(p.ulo[k] - u).max(u - p.uhi[k]);
-                    cost += 0.5 * p.r[k] * u * u;
                     if !u.is_finite() {
                         cbv = f64::INFINITY;
                     }
                 }
             }
             if t >= 1 && t < nn {
+                let eo = md.euclid_offset();
+                for (idx, mx) in &p.norm_bounds {
+                    let n = idx.iter().map(|k| x[eo + k].powi(2)).sum::<f64>().sqrt();
+                    if n - mx > sbv || !n.is_finite() {
+                        sbv = if n.is_finite() { n - mx } else { f64::INFINITY };
+                        sw = Where {
+                            step: t,
+                            plant: p.name.clone(),
+                            component: format!(
+                                "|{}|",
+                                idx.iter().map(|k| names[eo + k].as_str()).collect::<Vec<_>>().join(",")
+                            ),
+                        };
+                    }
+                }
                 for k in md.euclid_offset()..nx {
                     let v = (p.xlo[k] - x[k]).max(x[k] - p.xhi[k]).max(0.0);
                     if v > sbv || !x[k].is_finite() {
@@ -132,7 +147,7 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
                         sw = Where {
                             step: t,
                             plant: p.name.clone(),
-                            component: names[k].into(),
+                            component: names[k].clone(),
                         };
                     }
                 }
@@ -143,6 +158,9 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
         }
         let xn = &traj.x[i][nn];
         let eo = md.euclid_offset();
+        if let Some(term) = &p.terminal {
+            cost += term.eval(md, xn);
+        }
         if p.final_group_fixed() {
             let mut err = vec![0.0; md.group_dim()];
             md.group_error(xn, &p.xf[..eo], &mut err);
@@ -164,7 +182,7 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
                     fw = Where {
                         step: nn,
                         plant: p.name.clone(),
-                        component: names[k].into(),
+                        component: names[k].clone(),
                     };
                 }
             }

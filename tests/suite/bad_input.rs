@@ -182,7 +182,7 @@ fn scenario_corpus() {
             std::fs::read_to_string(scenario("quick_uw.toml"))
                 .unwrap()
                 .replacen("x1 = 0.03, ", "", 1),
-            vec!["group state is fixed as a whole"],
+            vec!["is fixed as a whole"],
         ),
         (
             "mass_on_satellite",

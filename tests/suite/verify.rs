@@ -140,3 +140,55 @@ fn paper_abnormal_certificate_is_flagged_vacuous() {
     assert_eq!(j["certificate_b"]["holds"], true);
     assert!(e.contains("proves nothing"));
 }
+
+#[test]
+fn transversality_known_answer_linear_quadratic_terminal_cost() {
+    let t = Tmp::new("verify-lq");
+    let csv = solve_to(&t, &data("lq_terminal.toml"));
+    let adj = t.path("adj.csv");
+    let (c, j, e) = verify_json(&csv, &["--adjoints", adj.to_str().unwrap()]);
+    assert_eq!(c, 0, "{e}");
+    assert_eq!(j["certificate_a"]["holds"], true, "{e}");
+    assert_eq!(j["certificate_c"]["holds"], true, "{e}");
+    let conds: Vec<String> = j["certificate_c"]["conditions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["condition"].as_str().unwrap().to_string())
+        .collect();
+    assert!(conds.iter().any(|c| c.contains("MP-iii")), "{conds:?}");
+    let (h, rows) = read_csv(&csv);
+    for r in rows.iter().take(20) {
+        let u: f64 = r[col(&h, "p.u1")].parse().unwrap();
+        assert!((u + 1.0 / 3.0).abs() < 1e-8, "u {u}");
+    }
+    let xn: f64 = rows[20][col(&h, "p.x1")].parse().unwrap();
+    assert!((xn - 1.0 / 3.0).abs() < 1e-8);
+    let (ah, arows) = read_csv(&adj);
+    for r in &arows {
+        let xi: f64 = r[col(&ah, "p.xi_x1")].parse().unwrap();
+        assert!((xi + 10.0 / 3.0).abs() < 1e-6, "xi {xi}");
+    }
+}
+
+#[test]
+fn so3_and_linear_scenarios_solve_and_pass_certificate_c() {
+    for s in [
+        "two_linear_terminal.toml",
+        "two_rigid_bodies.toml",
+        "three_satellites.toml",
+    ] {
+        let t = Tmp::new("verify-models");
+        let o = run(&[
+            "solve",
+            scenario(s).to_str().unwrap(),
+            "--out-dir",
+            t.0.to_str().unwrap(),
+            "--json",
+            "--quiet",
+        ]);
+        assert_eq!(code(&o), 0, "{s}: {}", stderr(&o));
+        let j = json(&o);
+        assert_eq!(j["verify"]["certificate_c"]["holds"], true, "{s}");
+    }
+}
