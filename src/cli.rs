@@ -45,13 +45,71 @@ pub enum Cmd {
     },
     /// List the models, their parameters, components and CSV columns.
     Models,
+    /// Draw SVG figures of a trajectory (controls with the schedule, states with bounds,
+    /// group states, and adjoints/switching gains when --adjoints is given).
+    ///
+    /// Example: mux-ocp plot out/two_satellites.csv -o out/figures
+    Plot(PlotArgs),
+    /// Write a commented template scenario that solves as is.
+    ///
+    /// Example: mux-ocp init satellite --plants 3 -o my.toml
+    Init(InitArgs),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell).
+    ///
+    /// Example: mux-ocp completions bash > /etc/bash_completion.d/mux-ocp
+    Completions {
+        /// Shell.
+        shell: clap_complete::Shell,
+    },
+}
+
+/// `plot` arguments.
+#[derive(clap::Args, Debug)]
+pub struct PlotArgs {
+    /// Trajectory CSV.
+    pub trajectory: PathBuf,
+    /// Output folder (default: beside the CSV).
+    #[arg(short = 'o', long)]
+    pub out_dir: Option<PathBuf>,
+    /// Scenario (default: the copy in <stem>.json beside the CSV).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Adjoints CSV from `verify --adjoints` (adds the adjoint and switching-gain figure).
+    #[arg(long)]
+    pub adjoints: Option<PathBuf>,
+}
+
+/// `init` arguments.
+#[derive(clap::Args, Debug)]
+pub struct InitArgs {
+    /// Model: satellite, uw_vehicle, rigid_body or linear.
+    pub model: String,
+    /// Number of plants.
+    #[arg(long, default_value_t = 2)]
+    pub plants: usize,
+    /// Write to this file (refuses to overwrite an existing one) instead of stdout.
+    #[arg(short = 'o', long)]
+    pub output: Option<PathBuf>,
 }
 
 /// `solve` arguments.
 #[derive(clap::Args, Debug)]
 pub struct SolveArgs {
-    /// Scenario file.
-    pub scenario: PathBuf,
+    /// Scenario file(s); several make a batch run (one child process per scenario).
+    #[arg(required = true)]
+    pub scenarios: Vec<PathBuf>,
+    /// Parallel jobs for a batch run.
+    #[arg(long, short = 'j', default_value_t = 1)]
+    pub jobs: usize,
+    /// Skip the verification of the result (its JSON then has no `verify`).
+    #[arg(long)]
+    pub no_verify: bool,
+    /// Also draw the SVG figures beside the outputs.
+    #[arg(long)]
+    pub plot: bool,
+    /// Output file stem (default: the scenario file's stem).
+    #[arg(long, hide = true)]
+    pub stem: Option<String>,
     /// Output folder (created if missing).
     #[arg(long, default_value = "out")]
     pub out_dir: PathBuf,
@@ -108,6 +166,9 @@ pub struct VerifyArgs {
     /// Write the reconstructed multipliers and switching gains per step to this CSV.
     #[arg(long)]
     pub adjoints: Option<PathBuf>,
+    /// Write a Markdown verification report to this file.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
 }
 
 /// Exit: bad input.
@@ -140,7 +201,21 @@ pub fn main() -> ExitCode {
 /// Run a parsed command; Err is a bad input (exit 2).
 pub fn run(cli: Cli) -> Result<u8, InputError> {
     match cli.cmd {
-        Cmd::Solve(a) => solve(a),
+        Cmd::Solve(a) => {
+            if a.scenarios.len() == 1 && a.jobs <= 1 {
+                solve(a)
+            } else {
+                batch(a)
+            }
+        }
+        Cmd::Plot(a) => plot_cmd(a),
+        Cmd::Init(a) => init_cmd(a),
+        Cmd::Completions { shell } => {
+            use clap::CommandFactory;
+            let mut cmd = Cli::command();
+            clap_complete::generate(shell, &mut cmd, "mux-ocp", &mut std::io::stdout());
+            Ok(0)
+        }
         Cmd::Verify(a) => verify_cmd(a),
         Cmd::Check { scenarios } => {
             for s in &scenarios {
@@ -181,6 +256,9 @@ fn ipopt_options(ens: &Ensemble, time_limit: Option<f64>) -> Result<Vec<(String,
         ("tol".into(), OptValue::Num(s.tol.unwrap_or(1e-8))),
         ("max_iter".into(), OptValue::Int(s.max_iter.unwrap_or(3000))),
         ("mu_strategy".into(), OptValue::Str("adaptive".into())),
+        // QAMD ordering: linear time per iteration in N here; MUMPS' automatic choice grows
+        // superlinearly (measured in the README's benchmark section)
+        ("mumps_pivot_order".into(), OptValue::Int(6)),
     ];
     if let Some(t) = time_limit.or(s.time_limit) {
         if !(t > 0.0 && t.is_finite()) {
@@ -214,7 +292,8 @@ fn stem(p: &Path) -> String {
 
 fn solve(a: SolveArgs) -> Result<u8, InputError> {
     let t0 = Instant::now();
-    let ens = scenario::load(&a.scenario)?;
+    let scen_path = a.scenarios[0].clone();
+    let ens = scenario::load(&scen_path)?;
     let method = a
         .method
         .clone()
@@ -251,7 +330,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     if !a.quiet {
         eprintln!(
             "mux-ocp: solving {} ({} plants, N = {}, h = {}) with method {method}",
-            a.scenario.display(),
+            scen_path.display(),
             ens.plants.len(),
             ens.n,
             ens.h
@@ -287,16 +366,19 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         Ok(r) => r,
         Err(e) => {
             if e.0.contains("Ipopt rejected option") {
-                return Err(input(format!("{}: {}", a.scenario.display(), e.0)));
+                return Err(input(format!("{}: {}", scen_path.display(), e.0)));
             }
             eprintln!("mux-ocp: {}", e.0);
             return Ok(1);
         }
     };
     let interrupted = res.status == SolveStatus::Interrupted || INTERRUPTED.load(Ordering::SeqCst);
-    let report = verify::verify(&ens, &res.traj, verify::VerifyOptions::default(), 0.0);
-    let primal = report.primal.clone();
-    let st = stem(&a.scenario);
+    let report = (!a.no_verify).then(|| verify::verify(&ens, &res.traj, verify::VerifyOptions::default(), 0.0));
+    let primal = match &report {
+        Some(r) => r.primal.clone(),
+        None => verify::primal::check(&ens, &res.traj, 1e-7),
+    };
+    let st = a.stem.clone().unwrap_or_else(|| stem(&scen_path));
     let csv_path = a.out_dir.join(format!("{st}.csv"));
     let json_path = a.out_dir.join(format!("{st}.json"));
     let mut relaxed_path = None;
@@ -318,7 +400,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     let wall = t0.elapsed().as_secs_f64();
     let mut summary = json!({
         "scenario": ens.name,
-        "scenario_file": a.scenario.display().to_string(),
+        "scenario_file": scen_path.display().to_string(),
         "method": method,
         "status": status.name(),
         "result": if interrupted { "interrupted" } else if ok { "ok" } else { "not_ok" },
@@ -363,17 +445,41 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     summary["relaxed_trajectory"] = json!(relaxed_path);
     write(&csv_path, &csvio::to_csv(&ens, &res.traj))?;
     let mut meta = summary.clone();
-    meta["scenario_toml"] = json!(std::fs::read_to_string(&a.scenario).unwrap_or_default());
+    meta["scenario_toml"] = json!(std::fs::read_to_string(&scen_path).unwrap_or_default());
     write(&json_path, &serde_json::to_string_pretty(&meta).unwrap_or_default())?;
+    let mut figures = vec![];
+    if a.plot {
+        match output::plot::plot_all(&ens, &res.traj, None, &a.out_dir, &st) {
+            Ok(f) => figures = f,
+            Err(e) => eprintln!("mux-ocp: plot failed: {e}"),
+        }
+    }
+    let report_path = a.out_dir.join(format!(
+        "{st}{}.report.md",
+        if interrupted { ".interrupted" } else { "" }
+    ));
+    if let Some(r) = &report {
+        let names: Vec<String> = figures
+            .iter()
+            .filter_map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()))
+            .collect();
+        let traj_name = csv_path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        write(&report_path, &r.markdown(&ens, &traj_name, Some(&summary), &names))?;
+    }
     if !a.quiet {
-        eprint!("{}", report.text());
+        if let Some(r) = &report {
+            eprint!("{}", r.text());
+        }
         eprintln!(
-            "mux-ocp: {} status {}, objective {:.6e}{}, multiplex_violation {:.1e}, max dynamics residual {:.1e}, {} switches, {:.2} s",
+            "mux-ocp: {} status {}, objective {:.9e}{}, multiplex_violation {:.1e}, max dynamics residual {:.1e}, {} switches, {:.2} s",
             ens.name,
             status.name(),
             objective,
             match (res.lower_bound, gap) {
-                (Some(lb), Some(g)) => format!(" (bound {lb:.6e}, gap {:.3}%)", g * 100.0),
+                (Some(lb), Some(g)) => format!(" (lower bound {lb:.9e}, gap {g:.2e})"),
                 _ => String::new(),
             },
             primal.multiplex_violation,
@@ -381,7 +487,16 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             primal.switches,
             wall
         );
-        eprintln!("mux-ocp: wrote {} and {}", csv_path.display(), json_path.display());
+        eprintln!(
+            "mux-ocp: wrote {}, {}{}",
+            csv_path.display(),
+            json_path.display(),
+            if report.is_some() {
+                format!(", {}", report_path.display())
+            } else {
+                String::new()
+            }
+        );
     }
     if a.json {
         println!("{}", serde_json::to_string(&summary).unwrap_or_default());
@@ -448,6 +563,22 @@ fn verify_cmd(a: VerifyArgs) -> Result<u8, InputError> {
             extras.active_mismatch[0]
         );
     }
+    if let Some(p) = &a.report {
+        let name = a
+            .trajectory
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let dir = a.trajectory.parent().map(Path::to_path_buf).unwrap_or_default();
+        let st = stem(&a.trajectory);
+        let figs: Vec<String> = ["controls", "states", "group", "adjoints"]
+            .iter()
+            .map(|k| format!("{st}.{k}.svg"))
+            .filter(|f| dir.join(f).exists())
+            .collect();
+        output::write_atomic(p, rep.markdown(&ens, &name, None, &figs).as_bytes())
+            .map_err(|e| input(format!("{}: cannot write: {e}", p.display())))?;
+    }
     if let Some(p) = &a.adjoints {
         output::write_atomic(p, rep.adjoints_csv(&ens).as_bytes())
             .map_err(|e| input(format!("{}: cannot write: {e}", p.display())))?;
@@ -460,4 +591,173 @@ fn verify_cmd(a: VerifyArgs) -> Result<u8, InputError> {
         println!("{}", serde_json::to_string(&v).unwrap_or_default());
     }
     Ok(if rep.verdict == "pass" { 0 } else { 1 })
+}
+
+/// A batch run: one child process per scenario, `jobs` at a time; a summary table on stderr,
+/// one JSON line per run on stdout with --json; exit code the worst of the runs.
+fn batch(a: SolveArgs) -> Result<u8, InputError> {
+    if a.warm_start.is_some() || a.schedule.is_some() {
+        return Err(input(
+            "--warm-start and --schedule apply to a single scenario, not to a batch".into(),
+        ));
+    }
+    if a.jobs == 0 {
+        return Err(input("--jobs must be >= 1".into()));
+    }
+    // validate every scenario first: a bad file stops nothing else, but is reported as exit 2
+    let mut stems: Vec<String> = a.scenarios.iter().map(|p| stem(p)).collect();
+    for i in 0..stems.len() {
+        if stems.iter().filter(|s| **s == stems[i]).count() > 1 {
+            // two scenarios with one stem: prefix the folder name so outputs never collide
+            let parent = a.scenarios[i]
+                .parent()
+                .and_then(|p| p.file_name())
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            stems[i] = format!("{parent}-{}", stem(&a.scenarios[i]));
+        }
+    }
+    for i in 0..stems.len() {
+        if stems.iter().filter(|s| **s == stems[i]).count() > 1 {
+            return Err(input(format!(
+                "{} and another scenario would write the same outputs ({}.*); rename one",
+                a.scenarios[i].display(),
+                stems[i]
+            )));
+        }
+    }
+    std::fs::create_dir_all(&a.out_dir)
+        .map_err(|e| input(format!("{}: cannot create output folder: {e}", a.out_dir.display())))?;
+    let exe = std::env::current_exe().map_err(|e| input(format!("cannot find the mux-ocp executable: {e}")))?;
+    let n = a.scenarios.len();
+    let queue = std::sync::Mutex::new((0..n).collect::<std::collections::VecDeque<usize>>());
+    let results: std::sync::Mutex<Vec<Option<(i32, Value, f64)>>> = std::sync::Mutex::new(vec![None; n]);
+    let t0 = Instant::now();
+    std::thread::scope(|sc| {
+        for _ in 0..a.jobs.min(n) {
+            sc.spawn(|| {
+                while let Some(i) = queue.lock().ok().and_then(|mut q| q.pop_front()) {
+                let mut cmd = std::process::Command::new(&exe);
+                cmd.arg("solve").arg(&a.scenarios[i]).arg("--out-dir").arg(&a.out_dir).arg("--json").arg("--quiet").arg("--stem").arg(&stems[i]);
+                if let Some(m) = &a.method {
+                    cmd.arg("--method").arg(m);
+                }
+                if let Some(v) = a.max_switches {
+                    cmd.arg("--max-switches").arg(v.to_string());
+                }
+                if let Some(v) = a.min_dwell {
+                    cmd.arg("--min-dwell").arg(v.to_string());
+                }
+                if let Some(v) = a.time_limit {
+                    cmd.arg("--time-limit").arg(v.to_string());
+                }
+                if let Some(l) = &a.ipopt_log {
+                    cmd.arg("--ipopt-log").arg(format!("{}.{}", l.display(), stems[i]));
+                }
+                if a.no_verify {
+                    cmd.arg("--no-verify");
+                }
+                if a.plot {
+                    cmd.arg("--plot");
+                }
+                let ts = Instant::now();
+                let out = cmd.stderr(std::process::Stdio::piped()).output();
+                let (code, v) = match out {
+                    Ok(o) => {
+                        let code = o.status.code().unwrap_or(130);
+                        let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_string();
+                        let v = serde_json::from_str::<Value>(&line).unwrap_or_else(|_| {
+                            let err = String::from_utf8_lossy(&o.stderr).trim().to_string();
+                            json!({"scenario_file": a.scenarios[i].display().to_string(), "status": "error", "error": err})
+                        });
+                        (code, v)
+                    }
+                    Err(e) => (2, json!({"scenario_file": a.scenarios[i].display().to_string(), "status": "error", "error": e.to_string()})),
+                };
+                let wall = ts.elapsed().as_secs_f64();
+                if a.json {
+                    println!("{}", serde_json::to_string(&v).unwrap_or_default());
+                }
+                if !a.quiet {
+                    eprintln!("mux-ocp: [{}] {} -> {} (exit {code}, {wall:.2} s)", stems[i], a.scenarios[i].display(), v["status"].as_str().unwrap_or("?"));
+                }
+                if let Ok(mut r) = results.lock() {
+                    r[i] = Some((code, v, wall));
+                }
+                }
+            });
+        }
+    });
+    let results = results.into_inner().unwrap_or_default();
+    let mut worst = 0;
+    eprintln!(
+        "\n{:<28} {:<14} {:>14} {:>10} {:>10} {:>8} {:>9} {:>5}",
+        "scenario", "status", "objective", "gap", "mux_viol", "verdict", "wall[s]", "exit"
+    );
+    for (i, r) in results.iter().enumerate() {
+        let (code, v, wall) = r.clone().unwrap_or((2, json!({"status": "not run"}), 0.0));
+        let code = if code == 130 { 130 } else { code };
+        worst = if worst == 130 || code == 130 {
+            130
+        } else {
+            worst.max(code)
+        };
+        let f = |k: &str| v[k].as_f64().map(|x| format!("{x:.4e}")).unwrap_or_else(|| "-".into());
+        eprintln!(
+            "{:<28} {:<14} {:>14} {:>10} {:>10} {:>8} {:>9.2} {:>5}",
+            stems[i],
+            v["status"].as_str().unwrap_or("?"),
+            f("objective"),
+            f("gap"),
+            f("multiplex_violation"),
+            v["verify"]["verdict"].as_str().unwrap_or("-"),
+            wall,
+            code
+        );
+        if let Some(e) = v["error"].as_str() {
+            eprintln!("    {}", e.lines().last().unwrap_or(""));
+        }
+    }
+    eprintln!(
+        "mux-ocp: {n} scenarios in {:.2} s, worst exit code {worst}",
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(worst as u8)
+}
+
+fn plot_cmd(a: PlotArgs) -> Result<u8, InputError> {
+    let ens = scenario_for(&a.trajectory, a.scenario.as_ref())?;
+    let (traj, _) = csvio::read(&a.trajectory, &ens)?;
+    let dir = a.out_dir.clone().unwrap_or_else(|| {
+        a.trajectory
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from("."))
+    });
+    std::fs::create_dir_all(&dir).map_err(|e| input(format!("{}: cannot create: {e}", dir.display())))?;
+    let files =
+        output::plot::plot_all(&ens, &traj, a.adjoints.as_deref(), &dir, &stem(&a.trajectory)).map_err(input)?;
+    for f in files {
+        eprintln!("mux-ocp: wrote {}", f.display());
+    }
+    Ok(0)
+}
+
+fn init_cmd(a: InitArgs) -> Result<u8, InputError> {
+    let text = crate::scenario::template::template(&a.model, a.plants).map_err(input)?;
+    match &a.output {
+        None => print!("{text}"),
+        Some(p) => {
+            if p.exists() {
+                return Err(input(format!(
+                    "{}: exists; not overwritten (remove it or choose another name)",
+                    p.display()
+                )));
+            }
+            output::write_atomic(p, text.as_bytes())
+                .map_err(|e| input(format!("{}: cannot write: {e}", p.display())))?;
+            eprintln!("mux-ocp: wrote {}", p.display());
+        }
+    }
+    Ok(0)
 }

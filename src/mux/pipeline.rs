@@ -140,6 +140,11 @@ pub fn solve_phase(
         !INTERRUPTED.load(Ordering::SeqCst)
     }));
     let mut options = opts.ipopt.clone();
+    if *form == Formulation::Relax && !options.iter().any(|(k, _)| k == "acceptable_iter") {
+        // the relaxation is degenerate where w -> 0 (v undetermined) and Ipopt tends to stop at
+        // its "acceptable" level; a bound needs a converged solve, so that exit is disabled
+        options.push(("acceptable_iter".into(), OptValue::Int(0)));
+    }
     if warm {
         for (k, v) in [
             ("mu_init", OptValue::Num(1e-6)),

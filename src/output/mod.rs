@@ -2,6 +2,7 @@
 //! and atomic file writes.
 
 pub mod csvio;
+pub mod plot;
 
 use std::io::Write;
 use std::path::Path;

@@ -1,6 +1,8 @@
 //! Scenario files: the TOML schema (unknown keys are errors) and its validation into an
 //! [`Ensemble`]: plants with models, bounds, boundary conditions and costs, ready for the NLP.
 
+pub mod template;
+
 use crate::plant::Model;
 use crate::plant::cost::Terminal;
 use serde::{Deserialize, Serialize};

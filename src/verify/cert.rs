@@ -124,79 +124,118 @@ fn tags(ens: &Ensemble, b: &Built) -> Vec<Tag> {
     v
 }
 
-/// The least-squares QP: min 1/2 |r|^2 + eps/2 |y|^2 s.t. E y - r = -grad f, y_b >= 0 (bound mults).
+/// The least-squares problem min 1/2 |E y - rhs|^2 + eps/2 |y|^2 over the multipliers y,
+/// with bounds on y (signs of bound and inequality multipliers). E is stored by rows (one row
+/// per free primal variable); the Hessian E^T E + eps I is constant and assembled once.
 struct Lsq {
     ny: usize,
-    nr: usize,
     rhs: Vec<f64>,
-    // per row: (y index, coefficient)
-    rows: Vec<Vec<(usize, f64)>>,
+    ptr: Vec<usize>,
+    ent: Vec<(usize, f64)>,
     ylo: Vec<f64>,
     yhi: Vec<f64>,
     eps: f64,
+    hrow: Vec<usize>,
+    hcol: Vec<usize>,
+    hval: Vec<f64>,
+}
+
+impl Lsq {
+    fn new(ny: usize, rows: Vec<Vec<(usize, f64)>>, rhs: Vec<f64>, ylo: Vec<f64>, yhi: Vec<f64>, eps: f64) -> Lsq {
+        let mut ptr = vec![0];
+        let mut ent = vec![];
+        for r in rows {
+            ent.extend(r);
+            ptr.push(ent.len());
+        }
+        // E^T E + eps I, lower triangle
+        let mut map: std::collections::HashMap<(usize, usize), usize> = std::collections::HashMap::new();
+        let (mut hrow, mut hcol, mut hval) = (vec![], vec![], vec![]);
+        for j in 0..ny {
+            map.insert((j, j), hrow.len());
+            hrow.push(j);
+            hcol.push(j);
+            hval.push(eps);
+        }
+        for q in 0..ptr.len() - 1 {
+            let row = &ent[ptr[q]..ptr[q + 1]];
+            for &(a, va) in row {
+                for &(b, vb) in row {
+                    if a >= b {
+                        let k = *map.entry((a, b)).or_insert_with(|| {
+                            hrow.push(a);
+                            hcol.push(b);
+                            hval.push(0.0);
+                            hrow.len() - 1
+                        });
+                        hval[k] += va * vb;
+                    }
+                }
+            }
+        }
+        Lsq {
+            ny,
+            rhs,
+            ptr,
+            ent,
+            ylo,
+            yhi,
+            eps,
+            hrow,
+            hcol,
+            hval,
+        }
+    }
+    fn nrows(&self) -> usize {
+        self.ptr.len() - 1
+    }
+    fn row(&self, q: usize) -> &[(usize, f64)] {
+        &self.ent[self.ptr[q]..self.ptr[q + 1]]
+    }
+    fn residual(&self, y: &[f64], q: usize) -> f64 {
+        self.row(q).iter().map(|(j, a)| a * y[*j]).sum::<f64>() - self.rhs[q]
+    }
 }
 
 impl Nlp for Lsq {
     fn n(&self) -> usize {
-        self.ny + self.nr
+        self.ny
     }
     fn m(&self) -> usize {
-        self.nr
+        0
     }
     fn var_bounds(&self) -> (Vec<f64>, Vec<f64>) {
-        let mut lo = self.ylo.clone();
-        lo.extend(std::iter::repeat_n(-1e20, self.nr));
-        let mut hi = self.yhi.clone();
-        hi.extend(std::iter::repeat_n(1e20, self.nr));
-        (lo, hi)
+        (self.ylo.clone(), self.yhi.clone())
     }
     fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
-        (self.rhs.clone(), self.rhs.clone())
+        (vec![], vec![])
     }
     fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
-        let (mut r, mut c) = (vec![], vec![]);
-        for (q, row) in self.rows.iter().enumerate() {
-            for (j, _) in row {
-                r.push(q);
-                c.push(*j);
-            }
-            r.push(q);
-            c.push(self.ny + q);
-        }
-        (r, c)
+        (vec![], vec![])
     }
     fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
-        let n = self.ny + self.nr;
-        ((0..n).collect(), (0..n).collect())
+        (self.hrow.clone(), self.hcol.clone())
     }
-    fn f(&mut self, x: &[f64]) -> f64 {
-        0.5 * x[self.ny..].iter().map(|v| v * v).sum::<f64>()
-            + 0.5 * self.eps * x[..self.ny].iter().map(|v| v * v).sum::<f64>()
+    fn f(&mut self, y: &[f64]) -> f64 {
+        let r: f64 = (0..self.nrows()).map(|q| self.residual(y, q).powi(2)).sum();
+        0.5 * r + 0.5 * self.eps * y.iter().map(|v| v * v).sum::<f64>()
     }
-    fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
-        for k in 0..x.len() {
-            g[k] = if k < self.ny { self.eps * x[k] } else { x[k] };
+    fn grad_f(&mut self, y: &[f64], g: &mut [f64]) {
+        for (k, v) in g.iter_mut().enumerate() {
+            *v = self.eps * y[k];
         }
-    }
-    fn g(&mut self, x: &[f64], g: &mut [f64]) {
-        for (q, row) in self.rows.iter().enumerate() {
-            g[q] = row.iter().map(|(j, a)| a * x[*j]).sum::<f64>() - x[self.ny + q];
-        }
-    }
-    fn jac_values(&mut self, _x: &[f64], v: &mut [f64]) {
-        let mut s = 0;
-        for row in &self.rows {
-            for (_, a) in row {
-                v[s] = *a;
-                s += 1;
+        for q in 0..self.nrows() {
+            let r = self.residual(y, q);
+            for &(j, a) in self.row(q) {
+                g[j] += a * r;
             }
-            v[s] = -1.0;
-            s += 1;
         }
     }
-    fn hess_values(&mut self, _x: &[f64], sigma: f64, _l: &[f64], v: &mut [f64]) {
-        for k in 0..v.len() {
-            v[k] = sigma * if k < self.ny { self.eps } else { 1.0 };
+    fn g(&mut self, _y: &[f64], _g: &mut [f64]) {}
+    fn jac_values(&mut self, _y: &[f64], _v: &mut [f64]) {}
+    fn hess_values(&mut self, _y: &[f64], sigma: f64, _l: &[f64], v: &mut [f64]) {
+        for (k, x) in v.iter_mut().enumerate() {
+            *x = sigma * self.hval[k];
         }
     }
 }
@@ -327,28 +366,19 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
         row_var.push(k);
     }
     let ny = m + bmult.len();
-    let mut lsq = Lsq {
-        ny,
-        nr: rows.len(),
-        rhs,
-        rows,
-        ylo,
-        yhi,
-        eps: 1e-12,
-    };
-    let y0 = vec![0.0; ny + lsq.nr];
+    let mut lsq = Lsq::new(ny, rows, rhs, ylo, yhi, 1e-12);
+    let y0 = vec![0.0; ny];
     let opts = vec![
-        ("tol".to_string(), OptValue::Num(1e-13)),
+        ("tol".to_string(), OptValue::Num(1e-14)),
         ("hessian_constant".into(), OptValue::Str("yes".into())),
-        ("jac_c_constant".into(), OptValue::Str("yes".into())),
-        ("jac_d_constant".into(), OptValue::Str("yes".into())),
         ("max_iter".into(), OptValue::Int(500)),
         ("mu_strategy".into(), OptValue::Str("adaptive".into())),
+        ("mumps_pivot_order".into(), OptValue::Int(7)),
     ];
     let sol = ipopt::solve(&mut lsq, &y0, &opts, &ipopt::LogTarget::default());
     let (status, y) = match sol {
         Ok(s) => (s.code.name(), s.x),
-        Err(e) => (e.to_string(), vec![0.0; ny + lsq.nr]),
+        Err(e) => (e.to_string(), vec![0.0; ny]),
     };
     // residuals per condition family
     let mut fam: Vec<(String, Vec<(f64, f64, usize)>)> = vec![];
@@ -364,8 +394,8 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
     let mut terms_max: f64 = 0.0;
     let mut per_row = vec![];
     for (q, &k) in row_var.iter().enumerate() {
-        let r = lsq.rows[q].iter().map(|(j, a)| a * y[*j]).sum::<f64>() + grad[k];
-        let terms = grad[k].abs() + lsq.rows[q].iter().map(|(j, a)| (a * y[*j]).abs()).sum::<f64>();
+        let r = lsq.residual(&y, q);
+        let terms = grad[k].abs() + lsq.row(q).iter().map(|(j, a)| (a * y[*j]).abs()).sum::<f64>();
         terms_max = terms_max.max(terms);
         per_row.push((r, terms, k));
     }

@@ -260,3 +260,152 @@ impl Report {
         out
     }
 }
+
+impl Report {
+    /// A verification report a person reads (Markdown): the scenario in a few lines, the
+    /// primal checks, each certificate with its residuals and meaning, switching gains, solver
+    /// statistics (when `solve` is given) and links to figures that exist beside it.
+    pub fn markdown(
+        &self,
+        ens: &Ensemble,
+        traj_name: &str,
+        solve: Option<&serde_json::Value>,
+        figures: &[String],
+    ) -> String {
+        let p = &self.primal;
+        let mut s = format!("# Verification report: {}\n\n", ens.name);
+        s += &format!("Trajectory `{traj_name}`, scenario `{}`.\n\n", ens.path.display());
+        s += &format!(
+            "**Verdict: {}** (judged on certificate {}; exit code {}).\n\n",
+            self.verdict.to_uppercase(),
+            self.judged_on,
+            if self.verdict == "pass" { 0 } else { 1 }
+        );
+        for r in &self.reasons {
+            s += &format!("- {r}\n");
+        }
+        s += "\n## Scenario\n\n";
+        s += &format!(
+            "- horizon: N = {} steps of h = {} s (T = {} s); at most m = {} of M = {} plants driven per step\n",
+            ens.n,
+            ens.h,
+            ens.n as f64 * ens.h,
+            ens.m,
+            ens.plants.len()
+        );
+        for pl in &ens.plants {
+            s += &format!(
+                "- `{}`: {} on {}, controls {} in [{}] .. [{}]{}\n",
+                pl.name,
+                pl.model.name(),
+                pl.model.group().name(),
+                pl.model.control_names().join(", "),
+                pl.ulo.iter().map(|v| format!("{v}")).collect::<Vec<_>>().join(", "),
+                pl.uhi.iter().map(|v| format!("{v}")).collect::<Vec<_>>().join(", "),
+                if pl.terminal.is_some() { ", terminal cost" } else { "" }
+            );
+        }
+        s += "\n## 1. Primal checks (recomputed from the scenario)\n\n| check | value | where |\n|---|---|---|\n";
+        s += &format!(
+            "| max dynamics residual | {:.3e} | step {} {} {} |\n",
+            p.max_dynamics_residual, p.dynamics_worst.step, p.dynamics_worst.plant, p.dynamics_worst.component
+        );
+        s += &format!("| group-membership drift | {:.3e} | |\n", p.group_drift);
+        s += &format!("| initial-state error | {:.3e} | |\n", p.initial_error);
+        s += &format!(
+            "| final-state error | {:.3e} | {} {} |\n",
+            p.final_error, p.final_worst.plant, p.final_worst.component
+        );
+        s += &format!("| control-bound violation | {:.3e} | |\n", p.control_bound_violation);
+        s += &format!(
+            "| state-bound violation (t = 1..N-1) | {:.3e} | step {} {} {} |\n",
+            p.state_bound_violation, p.state_worst.step, p.state_worst.plant, p.state_worst.component
+        );
+        s += &format!(
+            "| multiplexing violation ((m+1)-th largest scaled norm) | {:.3e} | step {} |\n",
+            p.multiplex_violation, p.multiplex_worst_step
+        );
+        s += &format!("| steps driving more than m plants | {} | |\n", p.steps_over_m);
+        s += &format!("| sum of z(U_t) | ({:.3e}, {:.3e}) | |\n", p.z_sum[0], p.z_sum[1]);
+        s += &format!("| cost (recomputed) | {:.10e} | |\n", p.cost);
+        s += &format!("| switches / idle steps | {} / {} | |\n\n", p.switches, p.idle_steps);
+        s += &format!("Feasible: **{}**; multiplexed: **{}**.\n", p.feasible, p.multiplexed);
+        for (k, c) in [
+            ("2", &self.certificate_a),
+            ("3", &self.certificate_b),
+            ("4", &self.certificate_c),
+        ] {
+            s += &format!(
+                "\n## {k}. Certificate {}: {}\n\n{}\n\n",
+                c.name,
+                if c.holds { "holds" } else { "does not hold" },
+                c.description
+            );
+            s += &format!(
+                "Largest relative residual {:.3e} (tolerance {:.0e}); least-squares solve: {}.\n\n",
+                c.max_rel, c.tol, c.lsq_status
+            );
+            s += "| condition | rows | max abs | where | max rel | where |\n|---|---|---|---|---|---|\n";
+            for d in &c.conditions {
+                s += &format!(
+                    "| {} | {} | {:.2e} | step {} {} {} | {:.2e} | step {} {} {} |\n",
+                    d.condition,
+                    d.rows,
+                    d.max_abs,
+                    d.worst.step,
+                    d.worst.plant,
+                    d.worst.component,
+                    d.max_rel,
+                    d.worst_rel.step,
+                    d.worst_rel.plant,
+                    d.worst_rel.component
+                );
+            }
+            if let Some(chi) = c.chi {
+                s += &format!("\nchi = ({:.6e}, {:.6e})\n", chi[0], chi[1]);
+            }
+            s += &format!("\nWhat it means: {}.\n", c.meaning);
+        }
+        let w = &self.switching;
+        s += &format!(
+            "\n## 5. Switching sensitivity\n\n{} steps would gain (first order) by driving another plant; the largest gain is {:.3e} at step {} (drive `{}`); the positive gains add up to {:.3e} of the cost. These are estimates for single-step changes of the schedule, which no small perturbation can make.\n",
+            w.steps_that_gain, w.max_gain, w.max_gain_step, w.max_gain_plant, w.total_gain_relative
+        );
+        if let Some(j) = solve {
+            s += "\n## Solver statistics\n\n";
+            s += &format!(
+                "Method `{}`, status `{}`, objective {}, lower bound {}, gap {}, {} Ipopt iterations, {:.3} s wall.\n\n",
+                j["method"].as_str().unwrap_or(""),
+                j["status"].as_str().unwrap_or(""),
+                j["objective"],
+                j["lower_bound"],
+                j["gap"],
+                j["iterations"],
+                j["wall_seconds"].as_f64().unwrap_or(f64::NAN)
+            );
+            s += "| phase | status | Ipopt status | iterations | inertia corrections | objective | wall [s] | callbacks [s] |\n|---|---|---|---|---|---|---|---|\n";
+            for ph in j["phases"].as_array().into_iter().flatten() {
+                s += &format!(
+                    "| {} | {} | {} | {} | {} | {:.6e} | {:.3} | {:.3} |\n",
+                    ph["name"].as_str().unwrap_or(""),
+                    ph["status"].as_str().unwrap_or(""),
+                    ph["ipopt_status"].as_str().unwrap_or(""),
+                    ph["iterations"],
+                    ph["regularized_iterations"],
+                    ph["objective"].as_f64().unwrap_or(f64::NAN),
+                    ph["wall_seconds"].as_f64().unwrap_or(f64::NAN),
+                    ph["callback_seconds"].as_f64().unwrap_or(f64::NAN)
+                );
+            }
+        }
+        if !figures.is_empty() {
+            s += "\n## Figures\n\n";
+            for f in figures {
+                s += &format!("- [{f}]({f})\n");
+            }
+        } else {
+            s += &format!("\nFigures: run `mux-ocp plot {traj_name}` to draw them beside the trajectory.\n");
+        }
+        s
+    }
+}
