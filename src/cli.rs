@@ -373,7 +373,9 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         }
     };
     let interrupted = res.status == SolveStatus::Interrupted || INTERRUPTED.load(Ordering::SeqCst);
-    let report = (!a.no_verify).then(|| verify::verify(&ens, &res.traj, verify::VerifyOptions::default(), 0.0));
+    // an interrupted run writes its iterate at once: no verification
+    let report =
+        (!a.no_verify && !interrupted).then(|| verify::verify(&ens, &res.traj, verify::VerifyOptions::default(), 0.0));
     let primal = match &report {
         Some(r) => r.primal.clone(),
         None => verify::primal::check(&ens, &res.traj, 1e-7),
@@ -472,6 +474,29 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     if !a.quiet {
         if let Some(r) = &report {
             eprint!("{}", r.text());
+        } else if !primal.feasible || !primal.multiplexed {
+            eprintln!(
+                "mux-ocp: constraints violated: dynamics {:.1e} (step {} {} {}), final state {:.1e} ({} {}), control bounds {:.1e}, state bounds {:.1e} (step {} {} {}), multiplexing {:.1e} (step {})",
+                primal.max_dynamics_residual,
+                primal.dynamics_worst.step,
+                primal.dynamics_worst.plant,
+                primal.dynamics_worst.component,
+                primal.final_error,
+                primal.final_worst.plant,
+                primal.final_worst.component,
+                primal.control_bound_violation,
+                primal.state_bound_violation,
+                primal.state_worst.step,
+                primal.state_worst.plant,
+                primal.state_worst.component,
+                primal.multiplex_violation,
+                primal.multiplex_worst_step
+            );
+        }
+        if interrupted {
+            eprintln!(
+                "mux-ocp: interrupted: the current iterate is written under {st}.interrupted.* (earlier {st}.csv/json untouched)"
+            );
         }
         eprintln!(
             "mux-ocp: {} status {}, objective {:.9e}{}, multiplex_violation {:.1e}, max dynamics residual {:.1e}, {} switches, {:.2} s",
@@ -605,9 +630,10 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
         return Err(input("--jobs must be >= 1".into()));
     }
     // validate every scenario first: a bad file stops nothing else, but is reported as exit 2
-    let mut stems: Vec<String> = a.scenarios.iter().map(|p| stem(p)).collect();
+    let base: Vec<String> = a.scenarios.iter().map(|p| stem(p)).collect();
+    let mut stems = base.clone();
     for i in 0..stems.len() {
-        if stems.iter().filter(|s| **s == stems[i]).count() > 1 {
+        if base.iter().filter(|s| **s == base[i]).count() > 1 {
             // two scenarios with one stem: prefix the folder name so outputs never collide
             let parent = a.scenarios[i]
                 .parent()

@@ -449,3 +449,72 @@ pub fn solve(
         failed_evaluations: ctx.failed,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// min (x - 2)^2 on [-10, 10]; f is NaN for x > 1.5 and the gradient panics for x > 1.9.
+    struct Nasty;
+    impl Nlp for Nasty {
+        fn n(&self) -> usize {
+            1
+        }
+        fn m(&self) -> usize {
+            0
+        }
+        fn var_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+            (vec![-10.0], vec![10.0])
+        }
+        fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+            (vec![], vec![])
+        }
+        fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
+            (vec![], vec![])
+        }
+        fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
+            (vec![0], vec![0])
+        }
+        fn f(&mut self, x: &[f64]) -> f64 {
+            if x[0] > 1.5 { f64::NAN } else { (x[0] - 2.0).powi(2) }
+        }
+        fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
+            assert!(x[0] <= 1.9, "deliberate panic inside a callback");
+            g[0] = 2.0 * (x[0] - 2.0);
+        }
+        fn g(&mut self, _x: &[f64], _g: &mut [f64]) {}
+        fn jac_values(&mut self, _x: &[f64], _v: &mut [f64]) {}
+        fn hess_values(&mut self, _x: &[f64], sigma: f64, _l: &[f64], v: &mut [f64]) {
+            v[0] = 2.0 * sigma;
+        }
+    }
+
+    #[test]
+    fn nan_and_panics_in_callbacks_are_failed_evaluations_not_crashes() {
+        let s = solve(
+            &mut Nasty,
+            &[0.0],
+            &[("max_iter".into(), OptValue::Int(50))],
+            &LogTarget::default(),
+        )
+        .unwrap();
+        assert!(
+            s.failed_evaluations > 0,
+            "NaN objective was not reported as a failed evaluation"
+        );
+        assert!(s.x[0] <= 1.5 + 1e-12, "the iterate entered the NaN region: {}", s.x[0]);
+        assert!(s.obj.is_finite());
+    }
+
+    #[test]
+    fn unknown_option_is_a_setup_error() {
+        let e = solve(
+            &mut Nasty,
+            &[0.0],
+            &[("no_such_option".into(), OptValue::Int(1))],
+            &LogTarget::default(),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("no_such_option"));
+    }
+}

@@ -200,9 +200,11 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
                                 umax,
                             },
                             vars,
-                            vec![1.0],
+                            // rows scaled by 1/eps: Ipopt's feasibility tolerance (1e-8)
+                            // would otherwise accept any product below it
+                            vec![1.0 / *eps],
                             &[-INF],
-                            &[*eps],
+                            &[1.0],
                         );
                     }
                 }

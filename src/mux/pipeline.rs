@@ -271,8 +271,9 @@ pub fn mpcc(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Re
     if ens.m != 1 {
         return Err(RunError("method mpcc supports max_active = 1 only".into()));
     }
-    for k in 0..7 {
-        let eps = 10f64.powi(-2 * k - 1);
+    // eps_k = 1e-4, 1e-5, ..., 1e-14 on products of squared scaled control norms
+    for k in 0..11 {
+        let eps = 10f64.powi(-4 - k);
         let (traj, ph, _, _) = solve_phase(
             ens,
             &format!("mpcc-eps{eps:.0e}"),

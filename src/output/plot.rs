@@ -42,6 +42,19 @@ fn range(vals: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
+/// The data range, widened to include a bound that lies within half a span of it.
+fn with_bounds((lo, hi): (f64, f64), bounds: impl Iterator<Item = f64>) -> (f64, f64) {
+    let span = hi - lo;
+    let (mut a, mut b) = (lo, hi);
+    for v in bounds.filter(|v| v.is_finite()) {
+        if v >= lo - 0.5 * span && v <= hi + 0.5 * span {
+            a = a.min(v - 0.02 * span);
+            b = b.max(v + 0.02 * span);
+        }
+    }
+    (a, b)
+}
+
 fn err<E: std::fmt::Display>(e: E) -> String {
     e.to_string()
 }
@@ -101,14 +114,9 @@ pub fn controls(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
             .map_err(err)?;
         ch.configure_mesh()
             .x_desc("time [s]")
-            .y_labels(mm.max(1))
-            .y_label_formatter(&|v| {
-                ens.plants
-                    .get(v.floor() as usize)
-                    .map(|p| p.name.clone())
-                    .unwrap_or_default()
-            })
+            .y_labels(0)
             .disable_y_mesh()
+            .label_style(("sans-serif", 13))
             .draw()
             .map_err(err)?;
         for (i, p) in ens.plants.iter().enumerate() {
@@ -121,22 +129,42 @@ pub fn controls(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
             .map_err(err)?
             .label(&p.name)
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
+            let style = TextStyle::from(("sans-serif", 13).into_font()).pos(plotters::style::text_anchor::Pos::new(
+                plotters::style::text_anchor::HPos::Right,
+                plotters::style::text_anchor::VPos::Center,
+            ));
+            ch.draw_series([Text::new(p.name.clone(), (-0.01 * tmax, i as f64 + 0.5), style)])
+                .map_err(err)?;
         }
         let panels = rest.split_evenly((mm, 1));
         for (i, p) in ens.plants.iter().enumerate() {
             let names = p.model.control_names();
-            let (lo, hi) = range(p.ulo.iter().chain(p.uhi.iter()).copied());
+            let (lo, hi) = with_bounds(
+                range((0..n).flat_map(|t| traj.u[i][t].clone())),
+                p.ulo.iter().chain(p.uhi.iter()).copied(),
+            );
             let mut ch = ChartBuilder::on(&panels[i])
-                .caption(format!("{} controls", p.name), ("sans-serif", 16))
+                .caption(
+                    format!(
+                        "{} controls (bounds: {}; dashed when in view)",
+                        p.name,
+                        names
+                            .iter()
+                            .enumerate()
+                            .map(|(k, nm)| format!("{nm} in [{}, {}]", p.ulo[k], p.uhi[k]))
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                    ("sans-serif", 16),
+                )
                 .margin(8)
                 .x_label_area_size(30)
                 .y_label_area_size(90)
                 .build_cartesian_2d(0.0..tmax, lo..hi)
                 .map_err(err)?;
-            let unit = unit_of(&p.model, &names[0]);
             ch.configure_mesh()
                 .x_desc("time [s]")
-                .y_desc(format!("control [{unit}]"))
+                .y_desc("control (units in legend)")
                 .draw()
                 .map_err(err)?;
             for (k, nm) in names.iter().enumerate() {
@@ -147,13 +175,14 @@ pub fn controls(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                     .collect();
                 ch.draw_series(LineSeries::new(pts, c.stroke_width(1)))
                     .map_err(err)?
-                    .label(format!("{}.{nm}", p.name))
+                    .label(format!("{}.{nm} [{}]", p.name, unit_of(&p.model, nm)))
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
             }
             for b in [p.ulo.clone(), p.uhi.clone()]
                 .iter()
                 .flatten()
                 .copied()
+                .filter(|b| *b >= lo && *b <= hi)
                 .collect::<Vec<_>>()
             {
                 ch.draw_series(DashedLineSeries::new(
@@ -195,9 +224,12 @@ pub fn states(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .chain(p.xhi[eo..].iter())
                 .copied()
                 .filter(|v| v.is_finite());
-            let (lo, hi) = range(vals.chain(bounds));
+            let (lo, hi) = with_bounds(range(vals), bounds);
             let mut ch = ChartBuilder::on(&panels[i])
-                .caption(format!("{} states", p.name), ("sans-serif", 16))
+                .caption(
+                    format!("{} states (bounds dashed when in view)", p.name),
+                    ("sans-serif", 16),
+                )
                 .margin(8)
                 .x_label_area_size(30)
                 .y_label_area_size(90)
@@ -205,7 +237,7 @@ pub fn states(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .map_err(err)?;
             ch.configure_mesh()
                 .x_desc("time [s]")
-                .y_desc(format!("state [{}]", unit_of(&p.model, &names[0])))
+                .y_desc("state (units in legend)")
                 .draw()
                 .map_err(err)?;
             for (k, nm) in names.iter().enumerate() {
@@ -218,7 +250,7 @@ pub fn states(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .label(format!("{}.{nm} [{}]", p.name, unit_of(&p.model, nm)))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
                 for b in [p.xlo[eo + k], p.xhi[eo + k]] {
-                    if b.is_finite() {
+                    if b.is_finite() && b >= lo && b <= hi {
                         ch.draw_series(DashedLineSeries::new(
                             vec![(0.0, b), (tmax, b)],
                             4,

@@ -1,0 +1,178 @@
+//! Solver faults end with their own status, exit 1 and the iterate written; Ctrl-C writes
+//! `<stem>.interrupted.*`, leaves the earlier result untouched and exits 130.
+use crate::util::*;
+
+fn with_solver(t: &Tmp, name: &str, extra: &str) -> std::path::PathBuf {
+    let p = t.path(&format!("{name}.toml"));
+    std::fs::write(&p, std::fs::read_to_string(scenario("quick_uw.toml")).unwrap() + extra).unwrap();
+    p
+}
+
+#[test]
+fn max_iter_ends_with_its_status_and_writes_the_iterate() {
+    let t = Tmp::new("maxiter");
+    let p = with_solver(&t, "mi", "\n[solver]\nmax_iter = 2\n");
+    let o = run(&[
+        "solve",
+        p.to_str().unwrap(),
+        "--method",
+        "zstate",
+        "--out-dir",
+        t.0.to_str().unwrap(),
+        "--json",
+        "--quiet",
+    ]);
+    assert_eq!(code(&o), 1, "{}", stderr(&o));
+    let j = json(&o);
+    assert_eq!(j["status"], "max_iter");
+    assert_eq!(j["result"], "not_ok");
+    assert!(t.path("mi.csv").exists() && t.path("mi.json").exists());
+    let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(t.path("mi.json")).unwrap()).unwrap();
+    assert_eq!(meta["status"], "max_iter");
+}
+
+#[test]
+fn time_limit_ends_with_its_status() {
+    let t = Tmp::new("timelimit");
+    let p = with_solver(&t, "tl", "");
+    let o = run(&[
+        "solve",
+        p.to_str().unwrap(),
+        "--out-dir",
+        t.0.to_str().unwrap(),
+        "--json",
+        "--quiet",
+        "--time-limit",
+        "0.001",
+    ]);
+    assert_eq!(code(&o), 1, "{}", stderr(&o));
+    assert_eq!(json(&o)["status"], "time_limit");
+}
+
+#[test]
+fn unreachable_final_state_is_reported_infeasible_with_the_violated_constraints() {
+    let t = Tmp::new("infeasible");
+    // 60 degrees in 10 s with |pi| <= 0.01 is out of reach (at most ~5.7 degrees)
+    let text = std::fs::read_to_string(scenario("quick_satellites.toml"))
+        .unwrap()
+        .replace("angle_deg = 4.0", "angle_deg = 60.0")
+        .replace("pi = 0.1 }", "pi = 0.01 }")
+        .replace("pi = 0.01 }\n\n[[plant]]", "pi = 0.01 }\n\n[[plant]]");
+    let p = t.path("unreachable.toml");
+    std::fs::write(&p, text).unwrap();
+    let o = run(&[
+        "solve",
+        p.to_str().unwrap(),
+        "--out-dir",
+        t.0.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(code(&o), 1, "{}", stderr(&o));
+    let j = json(&o);
+    let st = j["status"].as_str().unwrap();
+    assert!(
+        ["infeasible", "restoration_failed", "not_converged", "max_iter"].contains(&st),
+        "{st}"
+    );
+    assert_eq!(j["feasible"], false);
+    let e = stderr(&o);
+    assert!(e.contains("not feasible") && e.contains("final"), "{e}");
+}
+
+#[test]
+fn sigint_writes_the_interrupted_iterate_and_keeps_the_earlier_result() {
+    let t = Tmp::new("sigint");
+    let scen = scenario("two_uw_vehicles.toml");
+    // an earlier complete result of the same name
+    std::fs::write(t.path("two_uw_vehicles.csv"), "earlier result\n").unwrap();
+    let child = std::process::Command::new(bin())
+        .args([
+            "solve",
+            scen.to_str().unwrap(),
+            "--out-dir",
+            t.0.to_str().unwrap(),
+            "--quiet",
+            "--method",
+            "zstate",
+        ])
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    let st = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(130));
+    assert_eq!(
+        std::fs::read_to_string(t.path("two_uw_vehicles.csv")).unwrap(),
+        "earlier result\n"
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t.path("two_uw_vehicles.interrupted.json")).unwrap()).unwrap();
+    assert_eq!(meta["status"], "interrupted");
+    assert!(t.path("two_uw_vehicles.interrupted.csv").exists());
+    // no temporary files left behind
+    let left: Vec<_> = std::fs::read_dir(&t.0)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".tmp-"))
+        .collect();
+    assert!(left.is_empty());
+}
+
+#[test]
+fn batch_with_one_failing_scenario_completes_the_other_and_exits_1() {
+    let t = Tmp::new("batch");
+    let bad = with_solver(&t, "bad", "\n[solver]\nmax_iter = 1\n");
+    let good = scenario("quick_satellites.toml");
+    let out = t.path("out");
+    let o = run(&[
+        "solve",
+        good.to_str().unwrap(),
+        bad.to_str().unwrap(),
+        "--out-dir",
+        out.to_str().unwrap(),
+        "--jobs",
+        "2",
+        "--json",
+    ]);
+    assert_eq!(code(&o), 1, "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    let e = stderr(&o);
+    assert!(
+        e.contains("quick_satellites") && e.contains("bad") && e.contains("max_iter"),
+        "{e}"
+    );
+    assert!(out.join("quick_satellites.csv").exists() && out.join("quick_satellites.report.md").exists());
+    let good_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("quick_satellites.json")).unwrap()).unwrap();
+    assert_eq!(good_json["status"], "solved");
+}
+
+#[test]
+fn batch_outputs_never_collide() {
+    let t = Tmp::new("collide");
+    let a = t.path("a");
+    let b = t.path("b");
+    std::fs::create_dir_all(&a).unwrap();
+    std::fs::create_dir_all(&b).unwrap();
+    std::fs::copy(scenario("quick_satellites.toml"), a.join("s.toml")).unwrap();
+    std::fs::copy(data("single_lq.toml"), b.join("s.toml")).unwrap();
+    let out = t.path("out");
+    let o = run(&[
+        "solve",
+        a.join("s.toml").to_str().unwrap(),
+        b.join("s.toml").to_str().unwrap(),
+        "--out-dir",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    assert!(out.join("a-s.csv").exists() && out.join("b-s.csv").exists());
+}

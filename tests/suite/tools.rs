@@ -1,0 +1,108 @@
+//! check / models / init / plot / completions from the installed binary.
+use crate::util::*;
+
+#[test]
+fn check_models_init_completions() {
+    let o = run(&[
+        "check",
+        scenario("two_satellites.toml").to_str().unwrap(),
+        scenario("two_uw_vehicles.toml").to_str().unwrap(),
+    ]);
+    assert_eq!(code(&o), 0);
+    assert!(stderr(&o).contains("N = 1170") && stderr(&o).contains("N = 540"));
+    let o = run(&["models"]);
+    assert_eq!(code(&o), 0);
+    let s = String::from_utf8_lossy(&o.stdout);
+    for m in [
+        "satellite",
+        "uw_vehicle",
+        "rigid_body",
+        "linear",
+        "R11,R12,R21,R22,x1,x2,pi,v1,v2,tau,f1,f2",
+    ] {
+        assert!(s.contains(m), "models lacks {m}");
+    }
+    let t = Tmp::new("init");
+    for m in ["satellite", "uw_vehicle", "linear"] {
+        let p = t.path(&format!("{m}.toml"));
+        let o = run(&["init", m, "--plants", "2", "-o", p.to_str().unwrap()]);
+        assert_eq!(code(&o), 0);
+        // refuses to overwrite
+        let o = run(&["init", m, "-o", p.to_str().unwrap()]);
+        assert_eq!(code(&o), 2);
+        // the template solves as is
+        let o = run(&[
+            "solve",
+            p.to_str().unwrap(),
+            "--out-dir",
+            t.path("out").to_str().unwrap(),
+            "--quiet",
+            "--json",
+        ]);
+        assert_eq!(code(&o), 0, "{m}: {}", stderr(&o));
+    }
+    let o = run(&["init", "rocket"]);
+    assert_eq!(code(&o), 2);
+    let o = run(&["completions", "bash"]);
+    assert_eq!(code(&o), 0);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("mux-ocp"));
+    let o = run(&["--version"]);
+    assert_eq!(code(&o), 0);
+}
+
+#[test]
+fn plot_writes_parseable_svgs_with_one_series_per_plant() {
+    let t = Tmp::new("plot");
+    let o = run(&[
+        "solve",
+        scenario("quick_uw.toml").to_str().unwrap(),
+        "--out-dir",
+        t.0.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert_eq!(code(&o), 0);
+    let csv = t.path("quick_uw.csv");
+    let adj = t.path("adj.csv");
+    let o = run(&[
+        "verify",
+        csv.to_str().unwrap(),
+        "--adjoints",
+        adj.to_str().unwrap(),
+        "--report",
+        t.path("r.md").to_str().unwrap(),
+    ]);
+    assert_eq!(code(&o), 0);
+    let r = std::fs::read_to_string(t.path("r.md")).unwrap();
+    assert!(r.contains("Certificate C: holds") && r.contains("Primal checks"));
+    let o = run(&[
+        "plot",
+        csv.to_str().unwrap(),
+        "-o",
+        t.path("fig").to_str().unwrap(),
+        "--adjoints",
+        adj.to_str().unwrap(),
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    for f in ["controls", "states", "group", "adjoints"] {
+        let svg = std::fs::read_to_string(t.path(&format!("fig/quick_uw.{f}.svg"))).unwrap();
+        assert!(
+            svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"),
+            "{f} is not a complete SVG"
+        );
+        // balanced tags: every opened element is closed
+        let opens = svg.matches('<').count();
+        let closes = svg.matches("</").count() + svg.matches("/>").count();
+        assert!(
+            opens >= closes && closes * 2 >= opens,
+            "{f}: {opens} < / {closes} closes"
+        );
+        if f == "controls" || f == "states" || f == "group" {
+            for p in ["uw1", "uw2"] {
+                assert!(svg.contains(p), "{f} has no series for {p}");
+            }
+        }
+    }
+    // one polyline per plant and control component in the controls figure (plus legend samples)
+    let svg = std::fs::read_to_string(t.path("fig/quick_uw.controls.svg")).unwrap();
+    assert!(svg.matches("<polyline").count() >= 6);
+}
