@@ -56,8 +56,7 @@ fn unreachable_final_state_is_reported_infeasible_with_the_violated_constraints(
     let text = std::fs::read_to_string(scenario("quick_satellites.toml"))
         .unwrap()
         .replace("angle_deg = 4.0", "angle_deg = 60.0")
-        .replace("pi = 0.1 }", "pi = 0.01 }")
-        .replace("pi = 0.01 }\n\n[[plant]]", "pi = 0.01 }\n\n[[plant]]");
+        .replace("pi = 0.1 }", "pi = 0.01 }");
     let p = t.path("unreachable.toml");
     std::fs::write(&p, text).unwrap();
     let o = run(&[
