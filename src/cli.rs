@@ -256,9 +256,13 @@ fn ipopt_options(ens: &Ensemble, time_limit: Option<f64>) -> Result<Vec<(String,
         ("tol".into(), OptValue::Num(s.tol.unwrap_or(1e-8))),
         ("max_iter".into(), OptValue::Int(s.max_iter.unwrap_or(3000))),
         ("mu_strategy".into(), OptValue::Str("adaptive".into())),
-        // QAMD ordering: linear time per iteration in N here; MUMPS' automatic choice grows
-        // superlinearly (measured in the README's benchmark section)
-        ("mumps_pivot_order".into(), OptValue::Int(6)),
+        // MUMPS ordering, chosen from measurements (README, benchmark): QAMD keeps the time
+        // per iteration linear in N for small fleets, where MUMPS' automatic choice grows
+        // superlinearly; from 5 plants on, the automatic choice is several times faster
+        (
+            "mumps_pivot_order".into(),
+            OptValue::Int(if ens.plants.len() <= 4 { 6 } else { 7 }),
+        ),
     ];
     if let Some(t) = time_limit.or(s.time_limit) {
         if !(t > 0.0 && t.is_finite()) {

@@ -252,9 +252,26 @@ impl Kind {
     /// dynamics step, two group coordinates of g_t (every model is linear in g_t).
     fn skip_pair(&self, models: &[Model], a: usize, b: usize) -> bool {
         match self {
-            Kind::Dynamics { plant, .. } => {
-                let ng = models[*plant].euclid_offset();
-                a < ng && b < ng
+            Kind::Dynamics { plant, ctrl } => {
+                let md = &models[*plant];
+                let (ng, nx, nu) = (md.euclid_offset(), md.nx(), md.nu());
+                let (a, b) = (a.min(b), a.max(b));
+                if a < ng && b < ng {
+                    return true;
+                }
+                // the controls enter through a constant input matrix (u appears in linear
+                // terms only): no state-control and no control-control curvature, except
+                // the product w v of the relaxation
+                if md.constant_input_matrix() && b >= nx {
+                    if a < nx {
+                        return true;
+                    }
+                    return match ctrl {
+                        CtrlMap::Direct => true,
+                        CtrlMap::Relaxed => !(b == nx + nu && a < nx + nu),
+                    };
+                }
+                false
             }
             _ => false,
         }
@@ -534,7 +551,16 @@ impl ipopt::Nlp for ElementNlp {
             for j in 0..nv {
                 yd[j] = Dual64::from_re(y[j]);
             }
-            for k in 0..nv {
+            // a dynamics row x_{t+1,r} - f_r depends on x_{t+1} through the identity: those
+            // columns are constant and need no dual pass
+            let ident0 = match &e.kind {
+                Kind::Dynamics { plant, ctrl } => {
+                    let md = &self.models[*plant];
+                    md.nx() + md.nu() + (*ctrl == CtrlMap::Relaxed) as usize
+                }
+                _ => nv,
+            };
+            for k in 0..ident0 {
                 yd[k].eps = self.scale[e.vars[k]];
                 let mut out = [Dual64::from_re(0.0); MAXR];
                 e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
@@ -542,6 +568,10 @@ impl ipopt::Nlp for ElementNlp {
                 for r in 0..e.nrows {
                     v[e.jac_slot[r * nv + k]] += out[r].eps * e.row_scale[r];
                 }
+            }
+            for k in ident0..nv {
+                let r = k - ident0;
+                v[e.jac_slot[r * nv + k]] += self.scale[e.vars[k]] * e.row_scale[r];
             }
         }
     }

@@ -410,6 +410,11 @@ impl Model {
     pub fn control_affine(&self) -> bool {
         true
     }
+    /// Whether the control enters as B u with B constant (no product of u with the state):
+    /// true for every model here (pi + h tau, F^T v + h f / m, F^T Pi + h u, A x + B u).
+    pub fn constant_input_matrix(&self) -> bool {
+        true
+    }
 
     /// One step of the dynamics: `out` = next NLP state from state `x` and control `u`.
     pub fn step<T: Scalar>(&self, h: f64, x: &[T], u: &[T], out: &mut [T]) {

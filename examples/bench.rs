@@ -1,0 +1,293 @@
+//! Benchmark (not a test): `cargo run --release --example bench [-- --quick]`.
+//!
+//! Prints, per scenario and phase: Ipopt iterations, iterations with inertia corrections,
+//! wall time, time per iteration, time per iteration per step, the share of our callbacks,
+//! and the peak memory of the whole run (each scenario runs in its own `mux-ocp solve`
+//! process; peak RSS from wait4). Then the floor: the same Ipopt on banded double-integrator
+//! chains (3 variables per step per chain, exact derivatives) through our own binding.
+
+use mux_ocp::ipopt::{self, Nlp, OptValue};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+fn sat_pair(n: usize) -> String {
+    let h = 117.0 / n as f64;
+    std::fs::read_to_string("scenarios/two_satellites.toml")
+        .unwrap()
+        .replace("step = 0.1", &format!("step = {h}"))
+        .replace("duration = 117.0", &format!("steps = {n}"))
+        .replace("name = \"two_satellites\"", &format!("name = \"sat_pair_{n}\""))
+}
+
+fn fleet(m: usize) -> String {
+    let mut s = format!("name = \"fleet_{m}\"\n[horizon]\nstep = 0.1\nsteps = 1000\n[multiplex]\nmax_active = 1\n");
+    for i in 0..m {
+        let tgt = 20.0 + 70.0 * i as f64 / (m.max(2) - 1) as f64;
+        s += &format!(
+            "[[plant]]\nname = \"sat{}\"\nmodel = \"satellite\"\ninitial = {{ angle_deg = 0.0, pi = 0.0 }}\nfinal = {{ angle_deg = {tgt:.3}, pi = 0.0 }}\nbounds = {{ tau = 0.05, pi = 0.1 }}\n",
+            i + 1
+        );
+    }
+    s
+}
+
+/// Run `mux-ocp solve` and return (exit code, JSON, peak RSS in MiB, wall seconds).
+fn run(bin: &Path, scen: &Path, out: &Path) -> (i32, serde_json::Value, f64, f64) {
+    let t0 = Instant::now();
+    let child = std::process::Command::new(bin)
+        .args([
+            "solve",
+            scen.to_str().unwrap(),
+            "--out-dir",
+            out.to_str().unwrap(),
+            "--json",
+            "--quiet",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn mux-ocp");
+    let pid = child.id() as libc::pid_t;
+    let mut status = 0;
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: wait4 on our own child; the stdout pipe is read afterwards (output fits the pipe)
+    let mut stdout = child.stdout;
+    let mut text = String::new();
+    if let Some(s) = stdout.as_mut() {
+        use std::io::Read;
+        let _ = s.read_to_string(&mut text);
+    }
+    unsafe { libc::wait4(pid, &mut status, 0, &mut ru) };
+    let code = if libc::WIFEXITED(status) {
+        libc::WEXITSTATUS(status)
+    } else {
+        -1
+    };
+    let v = serde_json::from_str(text.lines().last().unwrap_or("")).unwrap_or(serde_json::Value::Null);
+    (code, v, ru.ru_maxrss as f64 / 1024.0, t0.elapsed().as_secs_f64())
+}
+
+/// The floor: `b` independent double integrators x1' = x1 + h x2, x2' = x2 + h u, cost
+/// sum u^2/2, fixed ends; variables ordered by step (3 b per step).
+struct Floor {
+    n: usize,
+    b: usize,
+    h: f64,
+}
+impl Floor {
+    fn nv(&self) -> usize {
+        3 * self.b
+    }
+    fn x(&self, t: usize, j: usize, k: usize) -> usize {
+        t * self.nv() + 3 * j + k
+    }
+}
+impl Nlp for Floor {
+    fn n(&self) -> usize {
+        (self.n + 1) * self.nv()
+    }
+    fn m(&self) -> usize {
+        self.n * 2 * self.b
+    }
+    fn var_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        let mut lo = vec![-1e20; self.n()];
+        let mut hi = vec![1e20; self.n()];
+        for j in 0..self.b {
+            for (t, v) in [(0, [0.0, 0.0]), (self.n, [1.0, 0.0])] {
+                for k in 0..2 {
+                    lo[self.x(t, j, k)] = v[k];
+                    hi[self.x(t, j, k)] = v[k];
+                }
+            }
+            for t in 0..=self.n {
+                lo[self.x(t, j, 2)] = -10.0;
+                hi[self.x(t, j, 2)] = 10.0;
+            }
+        }
+        (lo, hi)
+    }
+    fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        (vec![0.0; self.m()], vec![0.0; self.m()])
+    }
+    fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
+        let (mut r, mut c) = (vec![], vec![]);
+        for t in 0..self.n {
+            for j in 0..self.b {
+                let row = (t * self.b + j) * 2;
+                for (rr, cc) in [
+                    (row, self.x(t + 1, j, 0)),
+                    (row, self.x(t, j, 0)),
+                    (row, self.x(t, j, 1)),
+                    (row + 1, self.x(t + 1, j, 1)),
+                    (row + 1, self.x(t, j, 1)),
+                    (row + 1, self.x(t, j, 2)),
+                ] {
+                    r.push(rr);
+                    c.push(cc);
+                }
+            }
+        }
+        (r, c)
+    }
+    fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
+        let v: Vec<usize> = (0..self.n)
+            .flat_map(|t| (0..self.b).map(move |j| (t, j)))
+            .map(|(t, j)| self.x(t, j, 2))
+            .collect();
+        (v.clone(), v)
+    }
+    fn f(&mut self, x: &[f64]) -> f64 {
+        (0..self.n)
+            .flat_map(|t| (0..self.b).map(move |j| (t, j)))
+            .map(|(t, j)| 0.5 * x[self.x(t, j, 2)].powi(2))
+            .sum()
+    }
+    fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
+        g.iter_mut().for_each(|v| *v = 0.0);
+        for t in 0..self.n {
+            for j in 0..self.b {
+                g[self.x(t, j, 2)] = x[self.x(t, j, 2)];
+            }
+        }
+    }
+    fn g(&mut self, x: &[f64], g: &mut [f64]) {
+        for t in 0..self.n {
+            for j in 0..self.b {
+                let row = (t * self.b + j) * 2;
+                g[row] = x[self.x(t + 1, j, 0)] - x[self.x(t, j, 0)] - self.h * x[self.x(t, j, 1)];
+                g[row + 1] = x[self.x(t + 1, j, 1)] - x[self.x(t, j, 1)] - self.h * x[self.x(t, j, 2)];
+            }
+        }
+    }
+    fn jac_values(&mut self, _x: &[f64], v: &mut [f64]) {
+        for k in 0..self.n * self.b {
+            v[6 * k..6 * k + 6].copy_from_slice(&[1.0, -1.0, -self.h, 1.0, -1.0, -self.h]);
+        }
+    }
+    fn hess_values(&mut self, _x: &[f64], sigma: f64, _l: &[f64], v: &mut [f64]) {
+        v.iter_mut().for_each(|a| *a = sigma);
+    }
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let bin = PathBuf::from(std::env::var("MUX_OCP_BIN").unwrap_or_else(|_| "target/release/mux-ocp".into()));
+    assert!(
+        bin.exists(),
+        "build first: cargo build --release ({} missing)",
+        bin.display()
+    );
+    let dir = std::env::temp_dir().join(format!("mux-ocp-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut cases: Vec<(String, PathBuf)> = vec![
+        (
+            "two_satellites (paper, N=1170)".into(),
+            PathBuf::from("scenarios/two_satellites.toml"),
+        ),
+        (
+            "two_uw_vehicles (paper, N=540)".into(),
+            PathBuf::from("scenarios/two_uw_vehicles.toml"),
+        ),
+    ];
+    let ns: &[usize] = if quick { &[1000, 10000] } else { &[1000, 10000, 100000] };
+    for &n in ns {
+        let p = dir.join(format!("sat_pair_{n}.toml"));
+        std::fs::write(&p, sat_pair(n)).unwrap();
+        cases.push((format!("satellite pair N={n}"), p));
+    }
+    for m in [2, 4, 8, 16] {
+        let p = dir.join(format!("fleet_{m}.toml"));
+        std::fs::write(&p, fleet(m)).unwrap();
+        cases.push((format!("fleet M={m} N=1000"), p));
+    }
+    println!(
+        "| scenario | phase | iterations | inertia corr. | wall [s] | ms/iter | us/iter/step | callbacks | run wall [s] | peak RSS [MiB] | status | gap |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for (name, p) in &cases {
+        let (code, v, rss, wall) = run(&bin, p, &dir.join("out"));
+        let n = v["primal"]["multiplex_worst_step"]
+            .as_u64()
+            .map(|_| ())
+            .and(v["phases"].as_array().map(|_| ()))
+            .map(|_| 0)
+            .unwrap_or(0);
+        let _ = n;
+        let steps: f64 = mux_ocp::scenario::load(p).map(|e| e.n as f64).unwrap_or(f64::NAN);
+        for ph in v["phases"].as_array().into_iter().flatten() {
+            let it = ph["iterations"].as_f64().unwrap_or(0.0);
+            let w = ph["wall_seconds"].as_f64().unwrap_or(0.0);
+            let cb = ph["callback_seconds"].as_f64().unwrap_or(0.0);
+            let per = if it > 0.0 { w / it } else { f64::NAN };
+            println!(
+                "| {name} | {} | {} | {} | {:.3} | {} | {} | {} | {:.2} | {:.0} | {} (exit {code}) | {} |",
+                ph["name"].as_str().unwrap_or(""),
+                it,
+                ph["regularized_iterations"],
+                w,
+                if it > 0.0 {
+                    format!("{:.1}", per * 1e3)
+                } else {
+                    "-".into()
+                },
+                if it > 0.0 {
+                    format!("{:.1}", per / steps * 1e6)
+                } else {
+                    "-".into()
+                },
+                if w > 0.0 && it > 0.0 {
+                    format!("{:.0}%", 100.0 * cb / w)
+                } else {
+                    "-".into()
+                },
+                wall,
+                rss,
+                v["status"].as_str().unwrap_or("?"),
+                v["gap"]
+                    .as_f64()
+                    .map(|g| format!("{g:.1e}"))
+                    .unwrap_or_else(|| "-".into())
+            );
+        }
+        println!(
+            "| {name} | verify | | | {:.3} | | | | | | {} | |",
+            v["verify"]["wall_seconds"].as_f64().unwrap_or(f64::NAN),
+            v["verify"]["verdict"].as_str().unwrap_or("-")
+        );
+    }
+    println!(
+        "\nFloor: Ipopt {} through this binding, banded double integrators (exact derivatives)\n",
+        "3.11 + MUMPS"
+    );
+    println!("| variables/step | N | iterations | wall [s] | us/iter/step | ordering |");
+    println!("|---|---|---|---|---|---|");
+    for b in [1usize, 3] {
+        for &n in ns {
+            for order in [6i64, 4] {
+                if order == 4 && n < 100000 {
+                    continue;
+                }
+                let mut f = Floor {
+                    n,
+                    b,
+                    h: 1.0 / n as f64,
+                };
+                let x0 = vec![0.0; f.n()];
+                let t0 = Instant::now();
+                let opts = vec![
+                    ("mumps_pivot_order".to_string(), OptValue::Int(order)),
+                    ("tol".into(), OptValue::Num(1e-8)),
+                ];
+                let s = ipopt::solve(&mut f, &x0, &opts, &ipopt::LogTarget::default()).unwrap();
+                let w = t0.elapsed().as_secs_f64();
+                println!(
+                    "| {} | {n} | {} | {w:.3} | {:.1} | {} |",
+                    3 * b,
+                    s.iterations.max(1),
+                    w / s.iterations.max(1) as f64 / n as f64 * 1e6,
+                    if order == 6 { "QAMD" } else { "PORD" }
+                );
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
