@@ -32,6 +32,8 @@ fn fleet(m: usize) -> String {
 }
 
 /// Run `mux-ocp solve` and return (exit code, JSON, peak RSS in MiB, wall seconds).
+/// The child is reaped with wait4 (which also gives its peak RSS).
+#[allow(clippy::zombie_processes)]
 fn run(bin: &Path, scen: &Path, out: &Path) -> (i32, serde_json::Value, f64, f64) {
     let t0 = Instant::now();
     let child = std::process::Command::new(bin)
@@ -254,10 +256,7 @@ fn main() {
             v["verify"]["verdict"].as_str().unwrap_or("-")
         );
     }
-    println!(
-        "\nFloor: Ipopt {} through this binding, banded double integrators (exact derivatives)\n",
-        "3.11 + MUMPS"
-    );
+    println!("\nFloor: Ipopt 3.11 + MUMPS through this binding, banded double integrators (exact derivatives)\n");
     println!("| variables/step | N | iterations | wall [s] | us/iter/step | ordering |");
     println!("|---|---|---|---|---|---|");
     for b in [1usize, 3] {

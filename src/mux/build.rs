@@ -40,6 +40,29 @@ pub struct Built {
 
 const INF: f64 = f64::INFINITY;
 
+/// All k-subsets of 0..n in lexicographic order.
+pub fn subsets(n: usize, k: usize) -> Vec<Vec<usize>> {
+    let mut out = vec![];
+    if k == 0 || k > n {
+        return out;
+    }
+    let mut idx: Vec<usize> = (0..k).collect();
+    loop {
+        out.push(idx.clone());
+        let mut j = k;
+        while j > 0 && idx[j - 1] == n - k + j - 1 {
+            j -= 1;
+        }
+        if j == 0 {
+            return out;
+        }
+        idx[j - 1] += 1;
+        for l in j..k {
+            idx[l] = idx[l - 1] + 1;
+        }
+    }
+}
+
 /// State scales of a plant: 1 for group coordinates, the bound (or 1) for Euclidean ones.
 pub fn state_scale(p: &crate::scenario::Plant) -> Vec<f64> {
     let nx = p.model.nx();
@@ -151,6 +174,11 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
                     (xi[i][t] + eo..xi[i][t] + nx).collect(),
                 );
             }
+            if let Some(r) = p.control_ball {
+                // |u|_2 <= r (relaxed: |v|_2 <= r, the compact set v lives in)
+                let vars: Vec<usize> = (ci[i][t]..ci[i][t] + p.model.nu()).collect();
+                b.constraint(Kind::NormBound, vars, vec![1.0 / (r * r)], &[-INF], &[1.0]);
+            }
             if t >= 1 {
                 for (idx, mx) in &p.norm_bounds {
                     let vars: Vec<usize> = idx.iter().map(|k| xi[i][t] + eo + k).collect();
@@ -186,27 +214,21 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
                     .collect();
                 b.constraint(Kind::SumW, vars, vec![1.0], &[-INF], &[ens.m as f64]);
             }
-            Formulation::Mpcc(eps) if ens.m == 1 => {
-                for i in 0..mm {
-                    for j in i + 1..mm {
-                        let (pi, pj) = (&ens.plants[i], &ens.plants[j]);
-                        let mut vars: Vec<usize> = (ci[i][t]..ci[i][t] + pi.model.nu()).collect();
-                        vars.extend(ci[j][t]..ci[j][t] + pj.model.nu());
-                        let mut umax = pi.uscale();
-                        umax.extend(pj.uscale());
-                        b.constraint(
-                            Kind::Pair {
-                                ni: pi.model.nu(),
-                                umax,
-                            },
-                            vars,
-                            // rows scaled by 1/eps: Ipopt's feasibility tolerance (1e-8)
-                            // would otherwise accept any product below it
-                            vec![1.0 / *eps],
-                            &[-INF],
-                            &[1.0],
-                        );
+            Formulation::Mpcc(eps) => {
+                // every (m+1)-subset of plants: the product of their squared scaled norms
+                for sub in subsets(mm, ens.m + 1) {
+                    let mut vars = vec![];
+                    let mut umax = vec![];
+                    let mut sizes = vec![];
+                    for &i in &sub {
+                        let p = &ens.plants[i];
+                        vars.extend(ci[i][t]..ci[i][t] + p.model.nu());
+                        umax.extend(p.uscale());
+                        sizes.push(p.model.nu());
                     }
+                    // rows scaled by 1/eps: Ipopt's feasibility tolerance (1e-8) would
+                    // otherwise accept any product below it
+                    b.constraint(Kind::Subset { sizes, umax }, vars, vec![1.0 / *eps], &[-INF], &[1.0]);
                 }
             }
             _ => {}

@@ -268,9 +268,6 @@ pub fn mpcc(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Re
     let mut phases = vec![];
     let mut status = SolveStatus::Solved;
     let mut warm = start.is_some();
-    if ens.m != 1 {
-        return Err(RunError("method mpcc supports max_active = 1 only".into()));
-    }
     // eps_k = 1e-4, 1e-5, ..., 1e-14 on products of squared scaled control norms
     for k in 0..11 {
         let eps = 10f64.powi(-4 - k);

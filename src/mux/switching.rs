@@ -56,9 +56,15 @@ pub fn gains(ens: &Ensemble, traj: &Trajectory, xi: &[Vec<Vec<f64>>]) -> Vec<Swi
             for i in 0..mm {
                 let p = &ens.plants[i];
                 let g = control_gradient(&p.model, ens.h, &traj.x[i][t], &xi[i][t]);
-                let v: Vec<f64> = (0..g.len())
+                let mut v: Vec<f64> = (0..g.len())
                     .map(|k| (g[k] / p.r[k]).clamp(p.ulo[k], p.uhi[k]))
                     .collect();
+                if let Some(r) = p.control_ball {
+                    let n = v.iter().map(|a| a * a).sum::<f64>().sqrt();
+                    if n > r {
+                        v.iter_mut().for_each(|a| *a *= r / n);
+                    }
+                }
                 let gv = hgain(&g, &p.r, &v);
                 if act.contains(&i) {
                     current += hgain(&g, &p.r, &traj.u[i][t]);

@@ -77,11 +77,12 @@ pub enum Kind {
     },
     /// Local vars [w_1..w_M]: one row sum w.
     SumW,
-    /// Local vars [u_i, u_j]: one row |u_i/u_max|^2 |u_j/u_max|^2.
-    Pair {
-        /// Size of u_i.
-        ni: usize,
-        /// Bounds of u_i then u_j.
+    /// Local vars [u_i1, u_i2, ...] of an (m+1)-subset of plants: one row, the product of
+    /// their squared scaled control norms prod_k |u_ik / u_max|^2 (MPCC, m-of-M).
+    Subset {
+        /// Control sizes of the plants in the subset.
+        sizes: Vec<usize>,
+        /// Bounds of their controls, concatenated.
         umax: Vec<f64>,
     },
 }
@@ -209,18 +210,19 @@ impl Kind {
                 }
                 out[0] = s;
             }
-            Kind::Pair { ni, umax } => {
-                let mut a = T::zero();
-                let mut b = T::zero();
-                for k in 0..umax.len() {
-                    let v = y[k] / umax[k];
-                    if k < *ni {
+            Kind::Subset { sizes, umax } => {
+                let mut prod = T::one();
+                let mut off = 0;
+                for &n in sizes {
+                    let mut a = T::zero();
+                    for k in off..off + n {
+                        let v = y[k] / umax[k];
                         a += v * v;
-                    } else {
-                        b += v * v;
                     }
+                    prod *= a;
+                    off += n;
                 }
-                out[0] = a * b;
+                out[0] = prod;
             }
         }
     }

@@ -120,6 +120,8 @@ pub struct PlantSpec {
     /// Norm bounds on groups of Euclidean components.
     #[serde(default)]
     pub norm_bound: Vec<NormBoundSpec>,
+    /// Euclidean ball for the control: |u|_2 <= r (with or instead of box bounds).
+    pub control_ball: Option<f64>,
     /// Cost weights.
     #[serde(default)]
     pub cost: CostSpec,
@@ -192,6 +194,8 @@ pub struct Plant {
     pub terminal: Option<Terminal>,
     /// Norm bounds: (Euclidean component indices, max).
     pub norm_bounds: Vec<(Vec<usize>, f64)>,
+    /// Control ball radius (|u|_2 <= r), if any.
+    pub control_ball: Option<f64>,
 }
 
 impl Plant {
@@ -714,13 +718,35 @@ fn plant(path: &Path, at: &str, p: &PlantSpec, model: Model, h: f64) -> Result<P
             );
         }
     }
+    let control_ball = match p.control_ball {
+        None => None,
+        Some(r) => {
+            let r = finite(path, &format!("{at}.control_ball"), r)?;
+            if r <= 0.0 {
+                return err(
+                    path,
+                    &format!("{at}.control_ball"),
+                    format!("the radius must be > 0, got {r}"),
+                );
+            }
+            Some(r)
+        }
+    };
     for (i, c) in controls.iter().enumerate() {
         if ulo[i].is_nan() {
-            return err(
-                path,
-                &format!("{at}.bounds.{c}"),
-                "missing: every control needs a bound (the control set must be compact)",
-            );
+            match control_ball {
+                Some(r) => {
+                    ulo[i] = -r;
+                    uhi[i] = r;
+                }
+                None => {
+                    return err(
+                        path,
+                        &format!("{at}.bounds.{c}"),
+                        "missing: every control needs a bound or a control_ball (the control set must be compact)",
+                    );
+                }
+            }
         }
     }
     // norm bounds
@@ -981,6 +1007,7 @@ fn plant(path: &Path, at: &str, p: &PlantSpec, model: Model, h: f64) -> Result<P
         q,
         terminal,
         norm_bounds,
+        control_ball,
     })
 }
 

@@ -438,7 +438,12 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
             worst_rel: where_of(ens, tg[wr]),
         });
     }
-    let solved = status == "SolveSucceeded" || status == "SolvedToAcceptableLevel";
+    // the residuals are recomputed from the multipliers found, so any Ipopt exit that returned
+    // an iterate is usable (a least-squares solve often ends "search direction too small")
+    let solved = matches!(
+        status.as_str(),
+        "SolveSucceeded" | "SolvedToAcceptableLevel" | "SearchDirectionBecomesTooSmall" | "MaximumIterationsExceeded"
+    );
     let holds = solved && max_rel <= tol;
     let os = b.nlp.obj_scale;
     let chi = (which == Which::A).then(|| {

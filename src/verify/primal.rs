@@ -117,6 +117,10 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
                 }
                 cost += crate::plant::cost::control_cost(&p.r, &traj.u[i][t])
                     + crate::plant::cost::state_cost(&p.q, &x[md.euclid_offset()..]);
+                if let Some(r) = p.control_ball {
+                    let n = traj.u[i][t].iter().map(|u| u * u).sum::<f64>().sqrt();
+                    cbv = cbv.max(n - r);
+                }
                 for (k, u) in traj.u[i][t].iter().enumerate() {
                     cbv = cbv.max(p.ulo[k] - u).max(u - p.uhi[k]);
                     if !u.is_finite() {

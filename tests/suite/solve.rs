@@ -175,3 +175,83 @@ fn schedule_method_keeps_inactive_controls_exactly_zero() {
         assert_eq!(r[col(&h2, &format!("{off}.tau"))], "0", "step {t}");
     }
 }
+
+#[test]
+fn relaxed_bound_never_exceeds_the_multiplexed_cost_on_shipped_scenarios() {
+    for s in [
+        "quick_satellites.toml",
+        "quick_uw.toml",
+        "two_satellites.toml",
+        "two_uw_vehicles.toml",
+        "three_satellites.toml",
+        "two_linear_terminal.toml",
+    ] {
+        let t = Tmp::new("bound");
+        let o = run(&[
+            "solve",
+            scenario(s).to_str().unwrap(),
+            "--out-dir",
+            t.0.to_str().unwrap(),
+            "--json",
+            "--quiet",
+            "--no-verify",
+        ]);
+        assert_eq!(code(&o), 0, "{s}: {}", stderr(&o));
+        let j = json(&o);
+        let (lb, obj) = (j["lower_bound"].as_f64().unwrap(), j["objective"].as_f64().unwrap());
+        // a converged relaxed optimum, up to the solver's relative tolerance
+        assert!(lb <= obj * (1.0 + 1e-5), "{s}: bound {lb} > cost {obj}");
+        assert!(j["gap"].as_f64().unwrap() <= 0.01, "{s}: gap above 1%");
+        assert_eq!(j["multiplex_violation"].as_f64().unwrap(), 0.0, "{s}");
+    }
+}
+
+#[test]
+fn control_ball_and_mpcc_m_of_m() {
+    let t = Tmp::new("ball");
+    let o = run(&[
+        "solve",
+        data("rigid_ball.toml").to_str().unwrap(),
+        "--out-dir",
+        t.0.to_str().unwrap(),
+        "--json",
+        "--quiet",
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let j = json(&o);
+    assert_eq!(j["verify"]["certificate_c"]["holds"], true);
+    let (h, rows) = read_csv(&t.path("rigid_ball.csv"));
+    for r in rows.iter().take(60) {
+        for p in ["a", "b"] {
+            let n: f64 = (1..=3)
+                .map(|k| r[col(&h, &format!("{p}.u{k}"))].parse::<f64>().unwrap().powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(n <= 0.15 + 1e-9, "|u| = {n}");
+        }
+    }
+    // MPCC with m = 2 of 3 plants runs (products over 3-subsets)
+    let p = t.path("m2.toml");
+    std::fs::write(
+        &p,
+        std::fs::read_to_string(scenario("three_satellites.toml"))
+            .unwrap()
+            .replace("max_active = 1", "max_active = 2")
+            .replace("duration = 90.0", "duration = 20.0"),
+    )
+    .unwrap();
+    let o = run(&[
+        "solve",
+        p.to_str().unwrap(),
+        "--method",
+        "mpcc",
+        "--out-dir",
+        t.path("m").to_str().unwrap(),
+        "--json",
+        "--quiet",
+        "--no-verify",
+    ]);
+    let j = json(&o);
+    assert_eq!(j["method"], "mpcc");
+    assert!(j["phases"].as_array().unwrap().len() >= 1);
+}
