@@ -250,34 +250,45 @@ impl Kind {
             Kind::Cost { .. } | Kind::StateCost { .. } | Kind::TerminalCost { .. }
         )
     }
-    /// Pairs of local nonlinear variables whose second derivative is known to vanish: in a
-    /// dynamics step, two group coordinates of g_t (every model is linear in g_t).
-    fn skip_pair(&self, models: &[Model], a: usize, b: usize) -> bool {
+    /// What to do with a pair of local nonlinear variables in the Hessian.
+    /// - `Absent`: no entry (two group coordinates of g_t in a dynamics step: every model is
+    ///   linear in g_t);
+    /// - `Zero`: the second derivative vanishes (the controls enter through a constant input
+    ///   matrix, so no state-control and no control-control curvature except the product w v
+    ///   of the relaxation), but the entry stays in the structure: measured, MUMPS orders the
+    ///   KKT matrix better with it (N = 10,000: 24 instead of 54 us per iteration and step);
+    /// - `Eval`: computed with hyper-duals.
+    fn pair_kind(&self, models: &[Model], a: usize, b: usize) -> PairKind {
         match self {
             Kind::Dynamics { plant, ctrl } => {
                 let md = &models[*plant];
                 let (ng, nx, nu) = (md.euclid_offset(), md.nx(), md.nu());
                 let (a, b) = (a.min(b), a.max(b));
                 if a < ng && b < ng {
-                    return true;
+                    return PairKind::Absent;
                 }
-                // the controls enter through a constant input matrix (u appears in linear
-                // terms only): no state-control and no control-control curvature, except
-                // the product w v of the relaxation
                 if md.constant_input_matrix() && b >= nx {
-                    if a < nx {
-                        return true;
+                    let zero = a < nx
+                        || match ctrl {
+                            CtrlMap::Direct => true,
+                            CtrlMap::Relaxed => !(b == nx + nu && a < nx + nu),
+                        };
+                    if zero {
+                        return PairKind::Zero;
                     }
-                    return match ctrl {
-                        CtrlMap::Direct => true,
-                        CtrlMap::Relaxed => !(b == nx + nu && a < nx + nu),
-                    };
                 }
-                false
+                PairKind::Eval
             }
-            _ => false,
+            _ => PairKind::Eval,
         }
     }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum PairKind {
+    Absent,
+    Zero,
+    Eval,
 }
 
 /// An NLP assembled from elements.
@@ -390,10 +401,10 @@ impl Builder {
             let mut hpairs = vec![];
             for (ia, &a) in hvars.iter().enumerate() {
                 for &b in &hvars[ia..] {
-                    if kind.skip_pair(&self.models, a, b) {
+                    let pk = kind.pair_kind(&self.models, a, b);
+                    if pk == PairKind::Absent {
                         continue;
                     }
-                    hpairs.push((a, b));
                     let (ga, gb) = (vars[a], vars[b]);
                     let key = (ga.max(gb), ga.min(gb));
                     let next = hr.len();
@@ -402,7 +413,10 @@ impl Builder {
                         hc.push(key.1);
                         next
                     });
-                    hess_slot.push(slot);
+                    if pk == PairKind::Eval {
+                        hpairs.push((a, b));
+                        hess_slot.push(slot);
+                    }
                 }
             }
             elements.push(Element {

@@ -253,5 +253,5 @@ fn control_ball_and_mpcc_m_of_m() {
     ]);
     let j = json(&o);
     assert_eq!(j["method"], "mpcc");
-    assert!(j["phases"].as_array().unwrap().len() >= 1);
+    assert!(!j["phases"].as_array().unwrap().is_empty());
 }
