@@ -38,12 +38,16 @@ pub enum Cmd {
     /// Example: mux-ocp verify out/two_satellites.csv --json
     Verify(VerifyArgs),
     /// Validate a scenario without solving (every message solve would give).
+    ///
+    /// Example: mux-ocp check scenarios/*.toml
     Check {
         /// Scenario files.
         #[arg(required = true)]
         scenarios: Vec<PathBuf>,
     },
     /// List the models, their parameters, components and CSV columns.
+    ///
+    /// Example: mux-ocp models
     Models,
     /// Draw SVG figures of a trajectory (controls with the schedule, states with bounds,
     /// group states, and adjoints/switching gains when --adjoints is given).

@@ -13,6 +13,26 @@ use crate::ipopt;
 use crate::plant::{Model, Scalar};
 use num_dual::{Dual64, HyperDual64};
 use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
+/// A fast hasher for (row, col) keys while assembling sparsity (the default SipHash was 9% of
+/// all instructions of a fixed-schedule solve, measured with callgrind).
+#[derive(Default)]
+struct PairHasher(u64);
+impl Hasher for PairHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.0 = (self.0.rotate_left(5) ^ *b as u64).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+        }
+    }
+    fn write_usize(&mut self, i: usize) {
+        self.0 = (self.0.rotate_left(5) ^ i as u64).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+}
+type PairMap = HashMap<(usize, usize), usize, BuildHasherDefault<PairHasher>>;
 
 /// Largest number of variables one element may read.
 pub const MAXV: usize = 64;
@@ -377,8 +397,8 @@ impl Builder {
     }
     /// Finish: compute sparsity structures.
     pub fn build(self, obj_scale: f64) -> ElementNlp {
-        let mut jmap: HashMap<(usize, usize), usize> = HashMap::new();
-        let mut hmap: HashMap<(usize, usize), usize> = HashMap::new();
+        let mut jmap = PairMap::default();
+        let mut hmap = PairMap::default();
         let (mut jr, mut jc, mut hr, mut hc) = (vec![], vec![], vec![], vec![]);
         let mut elements = Vec::with_capacity(self.elements.len());
         for (kind, vars, row0, nrows, row_scale) in self.elements {
