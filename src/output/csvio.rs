@@ -33,8 +33,7 @@ pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
     out.push_str(&head.join(","));
     out.push('\n');
     let nn = traj.n();
-    let mut z = [0.0f64, 0.0];
-    let nus: Vec<usize> = ens.plants.iter().map(|p| p.model.nu()).collect();
+    let z = crate::verify::primal::z_path(ens, traj);
     for t in 0..=nn {
         let mut row: Vec<String> = vec![t.to_string(), fmt(t as f64 * ens.h)];
         row.push(if t < nn {
@@ -60,16 +59,8 @@ pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
                 row.push(if t < nn { fmt(w[i][t]) } else { String::new() });
             }
         }
-        row.push(fmt(z[0]));
-        row.push(fmt(z[1]));
-        if t < nn {
-            let us: Vec<f64> = (0..ens.plants.len())
-                .flat_map(|i| traj.u[i][t].iter().copied())
-                .collect();
-            let dz = crate::ocp::z_map(&us, &nus, ens.m);
-            z[0] += dz[0];
-            z[1] += dz[1];
-        }
+        row.push(fmt(z[t][0]));
+        row.push(fmt(z[t][1]));
         out.push_str(&row.join(","));
         out.push('\n');
     }

@@ -204,11 +204,12 @@ pub fn lgvi_f<T: Scalar>(j: &[f64; 9], jinv: &[f64; 9], h: f64, pi: &[T; 3]) -> 
     let hp = [pi[0] * h, pi[1] * h, pi[2] * h];
     let mut f = mat3_vec(jinv, &hp);
     let scale = hp.iter().fold(0.0f64, |a, v| a.max(v.re().abs())) + 1e-300;
-    for _ in 0..60 {
+    // one chord sweep; returns the residual's largest value part
+    let sweep = |f: &mut [T; 3]| -> f64 {
         let s = f[0] * f[0] + f[1] * f[1] + f[2] * f[2];
         let (a, b) = rodrigues_coeffs(s);
-        let jf = mat3_vec(j, &f);
-        let c = cross(&f, &jf);
+        let jf = mat3_vec(j, f);
+        let c = cross(f, &jf);
         let r = [
             jf[0] * a + c[0] * b - hp[0],
             jf[1] * a + c[1] * b - hp[1],
@@ -218,24 +219,13 @@ pub fn lgvi_f<T: Scalar>(j: &[f64; 9], jinv: &[f64; 9], h: f64, pi: &[T; 3]) -> 
         for k in 0..3 {
             f[k] -= d[k];
         }
-        let rn = r.iter().fold(0.0f64, |acc, v| acc.max(v.re().abs()));
+        r.iter().fold(0.0f64, |acc, v| acc.max(v.re().abs()))
+    };
+    for _ in 0..60 {
         // converged in value; two more sweeps let the derivative parts catch up
-        if rn <= 1e-17 * scale {
-            for _ in 0..2 {
-                let s = f[0] * f[0] + f[1] * f[1] + f[2] * f[2];
-                let (a, b) = rodrigues_coeffs(s);
-                let jf = mat3_vec(j, &f);
-                let c = cross(&f, &jf);
-                let r = [
-                    jf[0] * a + c[0] * b - hp[0],
-                    jf[1] * a + c[1] * b - hp[1],
-                    jf[2] * a + c[2] * b - hp[2],
-                ];
-                let d = mat3_vec(jinv, &r);
-                for k in 0..3 {
-                    f[k] -= d[k];
-                }
-            }
+        if sweep(&mut f) <= 1e-17 * scale {
+            sweep(&mut f);
+            sweep(&mut f);
             break;
         }
     }

@@ -278,19 +278,9 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
         }
     }
     if which == Which::A {
-        let mut z = [0.0, 0.0];
-        let nus: Vec<usize> = ens.plants.iter().map(|p| p.model.nu()).collect();
-        for t in 0..=ens.n {
+        for (t, z) in crate::verify::primal::z_path(ens, traj).iter().enumerate() {
             xp[b.zi[t]] = z[0];
             xp[b.zi[t] + 1] = z[1];
-            if t < ens.n {
-                let us: Vec<f64> = (0..ens.plants.len())
-                    .flat_map(|i| traj.u[i][t].iter().copied())
-                    .collect();
-                let dz = crate::ocp::z_map(&us, &nus, ens.m);
-                z[0] += dz[0];
-                z[1] += dz[1];
-            }
         }
     }
     let x = b.nlp.to_scaled(&xp);

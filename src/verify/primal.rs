@@ -61,6 +61,25 @@ pub struct Primal {
 /// Multiplexing counts as met below this.
 pub const MUX_TOL: f64 = 1e-6;
 
+/// The paper's auxiliary state along a trajectory: z_t = sum_{s<t} z(U_s) with physical
+/// controls, t = 0..N.
+pub fn z_path(ens: &Ensemble, traj: &Trajectory) -> Vec<[f64; 2]> {
+    let nus: Vec<usize> = ens.plants.iter().map(|p| p.model.nu()).collect();
+    let mut z = [0.0, 0.0];
+    let mut out = Vec::with_capacity(traj.n() + 1);
+    out.push(z);
+    for t in 0..traj.n() {
+        let us: Vec<f64> = (0..ens.plants.len())
+            .flat_map(|i| traj.u[i][t].iter().copied())
+            .collect();
+        let dz = crate::ocp::z_map(&us, &nus, ens.m);
+        z[0] += dz[0];
+        z[1] += dz[1];
+        out.push(z);
+    }
+    out
+}
+
 /// Scaled control norms per plant at step t.
 pub fn scaled_norms(ens: &Ensemble, traj: &Trajectory, t: usize) -> Vec<f64> {
     ens.plants
@@ -197,16 +216,9 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
     let mut mvs = 0;
     let mut over = 0;
     let mut idle = 0;
-    let mut z = [0.0, 0.0];
+    let z = z_path(ens, traj)[nn];
     for t in 0..nn {
         let mut s = scaled_norms(ens, traj, t);
-        let nus: Vec<usize> = ens.plants.iter().map(|p| p.model.nu()).collect();
-        let us: Vec<f64> = (0..ens.plants.len())
-            .flat_map(|i| traj.u[i][t].iter().copied())
-            .collect();
-        let dz = crate::ocp::z_map(&us, &nus, ens.m);
-        z[0] += dz[0];
-        z[1] += dz[1];
         if s.iter().all(|v| *v == 0.0) {
             idle += 1;
         }
