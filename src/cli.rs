@@ -17,7 +17,13 @@ use std::time::Instant;
 
 /// Optimal multiplexed control of plant ensembles on matrix Lie groups.
 #[derive(Parser, Debug)]
-#[command(name = "mux-ocp", version, about, long_about = None)]
+#[command(
+    name = "mux-ocp",
+    version,
+    about,
+    long_about = None,
+    after_help = "Exit codes: 0 success (converged, feasible, multiplexed / verdict pass); 1 ran, but the result is not that; 2 bad input or usage; 130 interrupted (Ctrl-C).\nThe README is the manual: scenario keys, output columns and fields, how to read the verify report."
+)]
 pub struct Cli {
     /// Subcommand.
     #[command(subcommand)]
@@ -30,6 +36,7 @@ pub enum Cmd {
     /// Solve a scenario and write DIR/<stem>.csv and DIR/<stem>.json.
     ///
     /// Examples:
+    #[command(verbatim_doc_comment)]
     ///   mux-ocp solve scenarios/two_satellites.toml --out-dir out
     ///   mux-ocp solve scenarios/two_satellites.toml --method zstate --json
     Solve(SolveArgs),
