@@ -187,6 +187,20 @@ pub const EXIT_INPUT: u8 = 2;
 
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
+    // a panic is a bug: say so in one line instead of Rust's default report
+    std::panic::set_hook(Box::new(|info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        let at = info
+            .location()
+            .map(|l| format!(" at {}:{}", l.file(), l.line()))
+            .unwrap_or_default();
+        eprintln!("mux-ocp: internal error (a bug; please report it with the input that caused it): {msg}{at}");
+    }));
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
