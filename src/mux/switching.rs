@@ -46,52 +46,49 @@ fn hgain(g: &[f64], r: &[f64], u: &[f64]) -> f64 {
 /// Switching gains for every step, from adjoints xi[i][t] (t = 0..N-1: multiplier of the row
 /// x_{t+1} = f(x_t, u_t)).
 pub fn gains(ens: &Ensemble, traj: &Trajectory, xi: &[Vec<Vec<f64>>]) -> Vec<SwitchGain> {
-    let mm = ens.plants.len();
     (0..ens.n)
         .map(|t| {
-            let mut best = (f64::NEG_INFINITY, 0, vec![]);
-            let mut current = 0.0;
             let act = traj.active(t);
-            let mut values = vec![];
-            for i in 0..mm {
-                let p = &ens.plants[i];
-                let g = control_gradient(&p.model, ens.h, &traj.x[i][t], &xi[i][t]);
-                let mut v: Vec<f64> = (0..g.len())
-                    .map(|k| (g[k] / p.r[k]).clamp(p.ulo[k], p.uhi[k]))
-                    .collect();
-                if let Some(r) = p.control_ball {
-                    let n = v.iter().map(|a| a * a).sum::<f64>().sqrt();
-                    if n > r {
-                        v.iter_mut().for_each(|a| *a *= r / n);
+            // per plant: best Hamiltonian gain, its control, and the gain of the current control
+            let values: Vec<(f64, Vec<f64>, f64)> = ens
+                .plants
+                .iter()
+                .enumerate()
+                .map(|(i, p)| {
+                    let g = control_gradient(&p.model, ens.h, &traj.x[i][t], &xi[i][t]);
+                    let mut v: Vec<f64> = (0..g.len())
+                        .map(|k| (g[k] / p.r[k]).clamp(p.ulo[k], p.uhi[k]))
+                        .collect();
+                    if let Some(r) = p.control_ball {
+                        let n = v.iter().map(|a| a * a).sum::<f64>().sqrt();
+                        if n > r {
+                            v.iter_mut().for_each(|a| *a *= r / n);
+                        }
                     }
-                }
-                let gv = hgain(&g, &p.r, &v);
-                if act.contains(&i) {
-                    current += hgain(&g, &p.r, &traj.u[i][t]);
-                }
-                values.push((gv, v));
-            }
-            // m = 1 (and m > 1 through the weakest active plant): swap one active plant out
-            let weakest = act.iter().copied().min_by(|a, b| {
-                let ga = values[*a].0;
-                let gb = values[*b].0;
-                ga.partial_cmp(&gb).unwrap_or(std::cmp::Ordering::Equal)
-            });
-            for (j, (gv, v)) in values.iter().enumerate() {
-                if act.contains(&j) {
-                    continue;
-                }
-                let base = if act.len() < ens.m {
-                    0.0
-                } else {
-                    weakest.map(|w| hgain_current(ens, traj, xi, w, t)).unwrap_or(current)
-                };
-                let val = gv - base;
-                if val > best.0 {
-                    best = (val, j, v.clone());
+                    (hgain(&g, &p.r, &v), v, hgain(&g, &p.r, &traj.u[i][t]))
+                })
+                .collect();
+            // with m plants already driven, one of them (the weakest) is swapped out
+            let base = if act.len() < ens.m {
+                0.0
+            } else {
+                act.iter()
+                    .copied()
+                    .min_by(|a, b| {
+                        values[*a]
+                            .0
+                            .partial_cmp(&values[*b].0)
+                            .unwrap_or(std::cmp::Ordering::Equal)
+                    })
+                    .map(|w| values[w].2)
+                    .unwrap_or(0.0)
+            };
+            let mut best = (f64::NEG_INFINITY, 0, vec![]);
+            for (j, (gv, v, _)) in values.iter().enumerate() {
+                if !act.contains(&j) && gv - base > best.0 {
+                    best = (gv - base, j, v.clone());
                 }
             }
-            let _ = current;
             SwitchGain {
                 t,
                 gain: if best.0.is_finite() { best.0 } else { 0.0 },
@@ -100,10 +97,4 @@ pub fn gains(ens: &Ensemble, traj: &Trajectory, xi: &[Vec<Vec<f64>>]) -> Vec<Swi
             }
         })
         .collect()
-}
-
-fn hgain_current(ens: &Ensemble, traj: &Trajectory, xi: &[Vec<Vec<f64>>], i: usize, t: usize) -> f64 {
-    let p = &ens.plants[i];
-    let g = control_gradient(&p.model, ens.h, &traj.x[i][t], &xi[i][t]);
-    hgain(&g, &p.r, &traj.u[i][t])
 }

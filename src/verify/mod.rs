@@ -102,18 +102,14 @@ pub fn verify(ens: &Ensemble, traj: &Trajectory, opts: VerifyOptions, extra_drif
     let mut reasons = vec![];
     if !p.feasible {
         reasons.push(format!(
-            "primal: not feasible (dynamics {:.1e} at step {} {} {}, final {:.1e}, initial {:.1e}, control bounds {:.1e}, state bounds {:.1e} at step {} {} {}, group drift {:.1e})",
+            "primal: not feasible (dynamics {:.1e} at {}, final {:.1e}, initial {:.1e}, control bounds {:.1e}, state bounds {:.1e} at {}, group drift {:.1e})",
             p.max_dynamics_residual,
-            p.dynamics_worst.step,
-            p.dynamics_worst.plant,
-            p.dynamics_worst.component,
+            p.dynamics_worst,
             p.final_error,
             p.initial_error,
             p.control_bound_violation,
             p.state_bound_violation,
-            p.state_worst.step,
-            p.state_worst.plant,
-            p.state_worst.component,
+            p.state_worst,
             p.group_drift
         ));
     }
@@ -164,12 +160,10 @@ impl Report {
             s += &format!("  - {r}\n");
         }
         s += &format!(
-            "1. primal: feasible {} | dynamics residual {:.2e} (step {} {} {}) | group drift {:.1e} | initial {:.1e} | final {:.1e} | control bounds {:.1e} | state bounds {:.1e}\n   multiplexed {} | violation {:.2e} (step {}) | sum z = ({:.1e}, {:.1e}) | cost {:.9e} | {} switches, {} idle steps\n",
+            "1. primal: feasible {} | dynamics residual {:.2e} ({}) | group drift {:.1e} | initial {:.1e} | final {:.1e} | control bounds {:.1e} | state bounds {:.1e}\n   multiplexed {} | violation {:.2e} (step {}) | sum z = ({:.1e}, {:.1e}) | cost {:.9e} | {} switches, {} idle steps\n",
             p.feasible,
             p.max_dynamics_residual,
-            p.dynamics_worst.step,
-            p.dynamics_worst.plant,
-            p.dynamics_worst.component,
+            p.dynamics_worst,
             p.group_drift,
             p.initial_error,
             p.final_error,
@@ -199,17 +193,8 @@ impl Report {
             );
             for d in &c.conditions {
                 s += &format!(
-                    "     {:<52} rows {:>6}  abs {:.2e} (step {} {} {})  rel {:.2e} (step {} {} {})\n",
-                    d.condition,
-                    d.rows,
-                    d.max_abs,
-                    d.worst.step,
-                    d.worst.plant,
-                    d.worst.component,
-                    d.max_rel,
-                    d.worst_rel.step,
-                    d.worst_rel.plant,
-                    d.worst_rel.component
+                    "     {:<52} rows {:>6}  abs {:.2e} ({})  rel {:.2e} ({})\n",
+                    d.condition, d.rows, d.max_abs, d.worst, d.max_rel, d.worst_rel
                 );
             }
             if let Some(chi) = c.chi {
@@ -307,8 +292,8 @@ impl Report {
         }
         s += "\n## 1. Primal checks (recomputed from the scenario)\n\n| check | value | where |\n|---|---|---|\n";
         s += &format!(
-            "| max dynamics residual | {:.3e} | step {} {} {} |\n",
-            p.max_dynamics_residual, p.dynamics_worst.step, p.dynamics_worst.plant, p.dynamics_worst.component
+            "| max dynamics residual | {:.3e} | {} |\n",
+            p.max_dynamics_residual, p.dynamics_worst
         );
         s += &format!("| group-membership drift | {:.3e} | |\n", p.group_drift);
         s += &format!("| initial-state error | {:.3e} | |\n", p.initial_error);
@@ -318,8 +303,8 @@ impl Report {
         );
         s += &format!("| control-bound violation | {:.3e} | |\n", p.control_bound_violation);
         s += &format!(
-            "| state-bound violation (t = 1..N-1) | {:.3e} | step {} {} {} |\n",
-            p.state_bound_violation, p.state_worst.step, p.state_worst.plant, p.state_worst.component
+            "| state-bound violation (t = 1..N-1) | {:.3e} | {} |\n",
+            p.state_bound_violation, p.state_worst
         );
         s += &format!(
             "| multiplexing violation ((m+1)-th largest scaled norm) | {:.3e} | step {} |\n",
@@ -348,17 +333,8 @@ impl Report {
             s += "| condition | rows | max abs | where | max rel | where |\n|---|---|---|---|---|---|\n";
             for d in &c.conditions {
                 s += &format!(
-                    "| {} | {} | {:.2e} | step {} {} {} | {:.2e} | step {} {} {} |\n",
-                    d.condition,
-                    d.rows,
-                    d.max_abs,
-                    d.worst.step,
-                    d.worst.plant,
-                    d.worst.component,
-                    d.max_rel,
-                    d.worst_rel.step,
-                    d.worst_rel.plant,
-                    d.worst_rel.component
+                    "| {} | {} | {:.2e} | {} | {:.2e} | {} |\n",
+                    d.condition, d.rows, d.max_abs, d.worst, d.max_rel, d.worst_rel
                 );
             }
             if let Some(chi) = c.chi {

@@ -17,6 +17,13 @@ pub struct Where {
     pub component: String,
 }
 
+impl std::fmt::Display for Where {
+    /// `step T PLANT COMPONENT`, as the reports print a location.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "step {} {} {}", self.step, self.plant, self.component)
+    }
+}
+
 /// The primal report.
 #[derive(Debug, Clone, Serialize)]
 pub struct Primal {
