@@ -59,6 +59,36 @@ fn err<E: std::fmt::Display>(e: E) -> String {
     e.to_string()
 }
 
+type Chart2d<'a, 'b> = ChartContext<
+    'a,
+    SVGBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// A labelled line with its legend entry.
+fn line<'a, 'b: 'a>(
+    ch: &mut Chart2d<'a, 'b>,
+    pts: impl IntoIterator<Item = (f64, f64)>,
+    c: RGBColor,
+    width: u32,
+    label: impl Into<String>,
+) -> PlotResult<()> {
+    ch.draw_series(LineSeries::new(pts, c.stroke_width(width)))
+        .map_err(err)?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+    Ok(())
+}
+
+/// The legend box every figure uses.
+fn legend<'a, 'b: 'a>(ch: &mut Chart2d<'a, 'b>) -> PlotResult<()> {
+    ch.configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+        .map_err(err)
+}
+
 /// Write every figure for `traj` into `dir`; returns the files written.
 pub fn plot_all(
     ens: &Ensemble,
@@ -173,10 +203,13 @@ pub fn controls(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 let pts: Vec<(f64, f64)> = (0..n)
                     .flat_map(|t| [(tt[t], traj.u[i][t][k]), (tt[t + 1], traj.u[i][t][k])])
                     .collect();
-                ch.draw_series(LineSeries::new(pts, c.stroke_width(1)))
-                    .map_err(err)?
-                    .label(format!("{}.{nm} [{}]", p.name, unit_of(&p.model, nm)))
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+                line(
+                    &mut ch,
+                    pts,
+                    c,
+                    1,
+                    format!("{}.{nm} [{}]", p.name, unit_of(&p.model, nm)),
+                )?;
             }
             for b in [p.ulo.clone(), p.uhi.clone()]
                 .iter()
@@ -193,11 +226,7 @@ pub fn controls(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 ))
                 .map_err(err)?;
             }
-            ch.configure_series_labels()
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .draw()
-                .map_err(err)?;
+            legend(&mut ch)?;
         }
         root.present().map_err(err)?;
     }
@@ -242,13 +271,13 @@ pub fn states(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .map_err(err)?;
             for (k, nm) in names.iter().enumerate() {
                 let c = color(i * 7 + k);
-                ch.draw_series(LineSeries::new(
+                line(
+                    &mut ch,
                     (0..=n).map(|t| (tt[t], traj.x[i][t][eo + k])),
-                    c.stroke_width(2),
-                ))
-                .map_err(err)?
-                .label(format!("{}.{nm} [{}]", p.name, unit_of(&p.model, nm)))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+                    c,
+                    2,
+                    format!("{}.{nm} [{}]", p.name, unit_of(&p.model, nm)),
+                )?;
                 for b in [p.xlo[eo + k], p.xhi[eo + k]] {
                     if b.is_finite() && b >= lo && b <= hi {
                         ch.draw_series(DashedLineSeries::new(
@@ -261,11 +290,7 @@ pub fn states(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                     }
                 }
             }
-            ch.configure_series_labels()
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .draw()
-                .map_err(err)?;
+            legend(&mut ch)?;
         }
         root.present().map_err(err)?;
     }
@@ -337,19 +362,15 @@ pub fn group(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .map_err(err)?;
             for (j, &i) in planar.iter().enumerate() {
                 let c = color(i * 7);
-                ch.draw_series(LineSeries::new(
+                line(
+                    &mut ch,
                     (0..=n).map(|t| (tt[t], angles[j][t])),
-                    c.stroke_width(2),
-                ))
-                .map_err(err)?
-                .label(ens.plants[i].name.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+                    c,
+                    2,
+                    ens.plants[i].name.clone(),
+                )?;
             }
-            ch.configure_series_labels()
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .draw()
-                .map_err(err)?;
+            legend(&mut ch)?;
             k += 1;
         }
         if !so2.is_empty() {
@@ -404,21 +425,17 @@ pub fn group(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .map_err(err)?;
             for &i in &se2 {
                 let c = color(i * 7);
-                ch.draw_series(LineSeries::new(
+                line(
+                    &mut ch,
                     (0..=n).map(|t| (traj.x[i][t][2], traj.x[i][t][3])),
-                    c.stroke_width(2),
-                ))
-                .map_err(err)?
-                .label(ens.plants[i].name.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+                    c,
+                    2,
+                    ens.plants[i].name.clone(),
+                )?;
                 ch.draw_series([Circle::new((traj.x[i][n][2], traj.x[i][n][3]), 4, c.filled())])
                     .map_err(err)?;
             }
-            ch.configure_series_labels()
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .draw()
-                .map_err(err)?;
+            legend(&mut ch)?;
             k += 1;
         }
         if !so3.is_empty() {
@@ -455,16 +472,15 @@ pub fn group(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .map_err(err)?;
             for (j, &i) in so3.iter().enumerate() {
                 let c = color(i * 7);
-                ch.draw_series(LineSeries::new((0..=n).map(|t| (tt[t], errs[j][t])), c.stroke_width(2)))
-                    .map_err(err)?
-                    .label(ens.plants[i].name.clone())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+                line(
+                    &mut ch,
+                    (0..=n).map(|t| (tt[t], errs[j][t])),
+                    c,
+                    2,
+                    ens.plants[i].name.clone(),
+                )?;
             }
-            ch.configure_series_labels()
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .draw()
-                .map_err(err)?;
+            legend(&mut ch)?;
         }
         root.present().map_err(err)?;
     }
@@ -511,19 +527,15 @@ pub fn adjoint_plot(ens: &Ensemble, path: &Path) -> PlotResult<String> {
             .map_err(err)?;
         for (j, &k) in xi_cols.iter().enumerate() {
             let c = color(j * 5);
-            ch.draw_series(LineSeries::new(
+            line(
+                &mut ch,
                 rows.iter().enumerate().map(|(i, r)| (t[i], num(r, k))),
-                c.stroke_width(2),
-            ))
-            .map_err(err)?
-            .label(head[k].to_string())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+                c,
+                2,
+                head[k].to_string(),
+            )?;
         }
-        ch.configure_series_labels()
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .draw()
-            .map_err(err)?;
+        legend(&mut ch)?;
         let (lo, hi) = range(rows.iter().map(|r| num(r, g)).chain([0.0]));
         let mut ch = ChartBuilder::on(&b)
             .caption(
@@ -540,18 +552,14 @@ pub fn adjoint_plot(ens: &Ensemble, path: &Path) -> PlotResult<String> {
             .y_desc("gain [cost]")
             .draw()
             .map_err(err)?;
-        ch.draw_series(LineSeries::new(
+        line(
+            &mut ch,
             rows.iter().enumerate().map(|(i, r)| (t[i], num(r, g))),
-            RED.stroke_width(1),
-        ))
-        .map_err(err)?
-        .label("switch_gain")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED.stroke_width(2)));
-        ch.configure_series_labels()
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .draw()
-            .map_err(err)?;
+            RED,
+            1,
+            "switch_gain",
+        )?;
+        legend(&mut ch)?;
         root.present().map_err(err)?;
     }
     Ok(s)
