@@ -17,13 +17,7 @@ fn scen_case(name: &str, text: &str, expect: &[&str]) {
     }
     assert!(!e.contains("panicked"), "{name}: panic: {e}");
     // solve gives the same message and exit code
-    let o2 = run(&[
-        "solve",
-        p.to_str().unwrap(),
-        "--out-dir",
-        t.path("out").to_str().unwrap(),
-        "--quiet",
-    ]);
+    let o2 = solve(&p, &t.path("out"), &["--quiet"]);
     assert_eq!(code(&o2), 2, "{name} (solve): {}", stderr(&o2));
 }
 
@@ -213,13 +207,7 @@ fn missing_file_and_bad_method_and_bad_option() {
     assert!(stderr(&o).contains("magic") && stderr(&o).contains("pipeline"));
     let p = t.path("opt.toml");
     std::fs::write(&p, base() + "\n[solver.ipopt]\nno_such_option = 3\n").unwrap();
-    let o = run(&[
-        "solve",
-        p.to_str().unwrap(),
-        "--out-dir",
-        t.0.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let o = solve(&p, &t.0, &["--quiet"]);
     assert_eq!(code(&o), 2, "{}", stderr(&o));
     assert!(stderr(&o).contains("no_such_option"), "{}", stderr(&o));
     let o = run(&["solve"]);
@@ -228,13 +216,7 @@ fn missing_file_and_bad_method_and_bad_option() {
 
 fn csv_case(name: &str, edit: impl Fn(&mut Vec<String>, &mut Vec<Vec<String>>), expect: &[&str]) {
     let t = Tmp::new(&format!("badcsv-{name}"));
-    let o = run(&[
-        "solve",
-        scenario("quick_satellites.toml").to_str().unwrap(),
-        "--out-dir",
-        t.0.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let o = solve(&scenario("quick_satellites.toml"), &t.0, &["--quiet"]);
     assert_eq!(code(&o), 0);
     let csv = t.path("quick_satellites.csv");
     let (mut h, mut rows) = read_csv(&csv);

@@ -35,16 +35,7 @@ fn max_iter_ends_with_its_status_and_writes_the_iterate() {
 fn time_limit_ends_with_its_status() {
     let t = Tmp::new("timelimit");
     let p = with_solver(&t, "tl", "");
-    let o = run(&[
-        "solve",
-        p.to_str().unwrap(),
-        "--out-dir",
-        t.0.to_str().unwrap(),
-        "--json",
-        "--quiet",
-        "--time-limit",
-        "0.001",
-    ]);
+    let o = solve(&p, &t.0, &["--json", "--quiet", "--time-limit", "0.001"]);
     assert_eq!(code(&o), 1, "{}", stderr(&o));
     assert_eq!(json(&o)["status"], "time_limit");
 }
@@ -59,13 +50,7 @@ fn unreachable_final_state_is_reported_infeasible_with_the_violated_constraints(
         .replace("pi = 0.1 }", "pi = 0.01 }");
     let p = t.path("unreachable.toml");
     std::fs::write(&p, text).unwrap();
-    let o = run(&[
-        "solve",
-        p.to_str().unwrap(),
-        "--out-dir",
-        t.0.to_str().unwrap(),
-        "--json",
-    ]);
+    let o = solve(&p, &t.0, &["--json"]);
     assert_eq!(code(&o), 1, "{}", stderr(&o));
     let j = json(&o);
     let st = j["status"].as_str().unwrap();

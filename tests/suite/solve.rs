@@ -70,14 +70,7 @@ fn pipeline_solves_quick_satellites_multiplexed_and_verified() {
 #[test]
 fn pipeline_solves_quick_uw_on_se2() {
     let t = Tmp::new("solve-uw");
-    let o = run(&[
-        "solve",
-        scenario("quick_uw.toml").to_str().unwrap(),
-        "--out-dir",
-        t.0.to_str().unwrap(),
-        "--json",
-        "--quiet",
-    ]);
+    let o = solve(&scenario("quick_uw.toml"), &t.0, &["--json", "--quiet"]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let j = json(&o);
     assert_eq!(j["status"], "solved");
@@ -114,13 +107,7 @@ fn same_scenario_gives_byte_identical_csv() {
     let a = t.path("a");
     let b = t.path("b");
     for d in [&a, &b] {
-        let o = run(&[
-            "solve",
-            scenario("quick_uw.toml").to_str().unwrap(),
-            "--out-dir",
-            d.to_str().unwrap(),
-            "--quiet",
-        ]);
+        let o = solve(&scenario("quick_uw.toml"), d, &["--quiet"]);
         assert_eq!(code(&o), 0);
     }
     let x = std::fs::read(a.join("quick_uw.csv")).unwrap();
@@ -187,15 +174,7 @@ fn relaxed_bound_never_exceeds_the_multiplexed_cost_on_shipped_scenarios() {
         "two_linear_terminal.toml",
     ] {
         let t = Tmp::new("bound");
-        let o = run(&[
-            "solve",
-            scenario(s).to_str().unwrap(),
-            "--out-dir",
-            t.0.to_str().unwrap(),
-            "--json",
-            "--quiet",
-            "--no-verify",
-        ]);
+        let o = solve(&scenario(s), &t.0, &["--json", "--quiet", "--no-verify"]);
         assert_eq!(code(&o), 0, "{s}: {}", stderr(&o));
         let j = json(&o);
         let (lb, obj) = (j["lower_bound"].as_f64().unwrap(), j["objective"].as_f64().unwrap());
@@ -209,14 +188,7 @@ fn relaxed_bound_never_exceeds_the_multiplexed_cost_on_shipped_scenarios() {
 #[test]
 fn control_ball_and_mpcc_m_of_m() {
     let t = Tmp::new("ball");
-    let o = run(&[
-        "solve",
-        data("rigid_ball.toml").to_str().unwrap(),
-        "--out-dir",
-        t.0.to_str().unwrap(),
-        "--json",
-        "--quiet",
-    ]);
+    let o = solve(&data("rigid_ball.toml"), &t.0, &["--json", "--quiet"]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let j = json(&o);
     assert_eq!(j["verify"]["certificate_c"]["holds"], true);

@@ -31,14 +31,7 @@ fn check_models_init_completions() {
         let o = run(&["init", m, "-o", p.to_str().unwrap()]);
         assert_eq!(code(&o), 2);
         // the template solves as is
-        let o = run(&[
-            "solve",
-            p.to_str().unwrap(),
-            "--out-dir",
-            t.path("out").to_str().unwrap(),
-            "--quiet",
-            "--json",
-        ]);
+        let o = solve(&p, &t.path("out"), &["--quiet", "--json"]);
         assert_eq!(code(&o), 0, "{m}: {}", stderr(&o));
     }
     let o = run(&["init", "rocket"]);
@@ -53,13 +46,7 @@ fn check_models_init_completions() {
 #[test]
 fn plot_writes_parseable_svgs_with_one_series_per_plant() {
     let t = Tmp::new("plot");
-    let o = run(&[
-        "solve",
-        scenario("quick_uw.toml").to_str().unwrap(),
-        "--out-dir",
-        t.0.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let o = solve(&scenario("quick_uw.toml"), &t.0, &["--quiet"]);
     assert_eq!(code(&o), 0);
     let csv = t.path("quick_uw.csv");
     let adj = t.path("adj.csv");

@@ -44,6 +44,13 @@ pub fn run(args: &[&str]) -> Output {
     Command::new(bin()).args(args).output().unwrap()
 }
 
+/// `mux-ocp solve SCENARIO --out-dir OUT EXTRA...`
+pub fn solve(scenario: &Path, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["solve", scenario.to_str().unwrap(), "--out-dir", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
 pub fn code(o: &Output) -> i32 {
     o.status.code().unwrap_or(-1)
 }

@@ -2,13 +2,7 @@ use crate::util::*;
 use std::path::Path;
 
 fn solve_to(t: &Tmp, scen: &Path) -> std::path::PathBuf {
-    let o = run(&[
-        "solve",
-        scen.to_str().unwrap(),
-        "--out-dir",
-        t.0.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let o = solve(scen, &t.0, &["--quiet"]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     t.path(&format!("{}.csv", scen.file_stem().unwrap().to_str().unwrap()))
 }
@@ -179,14 +173,7 @@ fn so3_and_linear_scenarios_solve_and_pass_certificate_c() {
         "three_satellites.toml",
     ] {
         let t = Tmp::new("verify-models");
-        let o = run(&[
-            "solve",
-            scenario(s).to_str().unwrap(),
-            "--out-dir",
-            t.0.to_str().unwrap(),
-            "--json",
-            "--quiet",
-        ]);
+        let o = solve(&scenario(s), &t.0, &["--json", "--quiet"]);
         assert_eq!(code(&o), 0, "{s}: {}", stderr(&o));
         let j = json(&o);
         assert_eq!(j["verify"]["certificate_c"]["holds"], true, "{s}");
