@@ -476,7 +476,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     summary["relaxed_trajectory"] = json!(relaxed_path);
     write(&csv_path, &csvio::to_csv(&ens, &res.traj))?;
     let mut meta = summary.clone();
-    meta["scenario_toml"] = json!(std::fs::read_to_string(&scen_path).unwrap_or_default());
+    meta["scenario_toml"] = json!(ens.text);
     write(&json_path, &serde_json::to_string_pretty(&meta).unwrap_or_default())?;
     let mut figures = vec![];
     if a.plot {

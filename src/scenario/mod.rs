@@ -232,6 +232,8 @@ pub struct Ensemble {
     pub spec: ScenarioSpec,
     /// File it came from.
     pub path: PathBuf,
+    /// The scenario text as read (copied into the run's JSON).
+    pub text: String,
 }
 
 /// Read and validate a scenario file.
@@ -245,7 +247,9 @@ pub fn load(path: &Path) -> Result<Ensemble, InputError> {
 pub fn parse(text: &str, path: &Path) -> Result<Ensemble, InputError> {
     let spec: ScenarioSpec =
         toml::from_str(text).map_err(|e| InputError(format!("{}: {}", path.display(), e.to_string().trim_end())))?;
-    validate(spec, path)
+    let mut e = validate(spec, path)?;
+    e.text = text.to_string();
+    Ok(e)
 }
 
 fn err<T>(path: &Path, key: &str, msg: impl std::fmt::Display) -> Result<T, InputError> {
@@ -346,6 +350,7 @@ pub fn validate(spec: ScenarioSpec, path: &Path) -> Result<Ensemble, InputError>
         solver: spec.solver.clone(),
         spec,
         path: path.to_path_buf(),
+        text: String::new(),
     })
 }
 
