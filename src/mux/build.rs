@@ -644,6 +644,49 @@ mod tests {
     }
 
     #[test]
+    fn closed_form_derivatives_equal_dual_numbers() {
+        use crate::ipopt::Nlp;
+        for s in ["quick_satellites.toml", "quick_uw.toml"] {
+            let mut ens = scen(s);
+            ens.n = 6;
+            let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();
+            for form in [
+                Formulation::Relax,
+                Formulation::Schedule(mask.clone()),
+                Formulation::ZState,
+            ] {
+                let mut hand = build(&ens, &form);
+                let mut dual = build(&ens, &form);
+                dual.nlp.closed_form = false;
+                // every variable moved off the boundary-condition guess (pi, v nonzero)
+                let x: Vec<f64> = point(&ens, &hand)
+                    .iter()
+                    .enumerate()
+                    .map(|(k, v)| v + 0.05 * (k as f64 * 0.7).cos())
+                    .collect();
+                let lam: Vec<f64> = (0..hand.nlp.m()).map(|r| (r as f64 * 1.3).sin()).collect();
+                let nj = hand.nlp.jac_structure().0.len();
+                let nh = hand.nlp.hess_structure().0.len();
+                let (mut j1, mut j2, mut h1, mut h2) = (vec![0.0; nj], vec![0.0; nj], vec![0.0; nh], vec![0.0; nh]);
+                // twice: the second call takes the constant columns from the cache
+                for _ in 0..2 {
+                    hand.nlp.jac_values(&x, &mut j1);
+                    hand.nlp.hess_values(&x, 0.7, &lam, &mut h1);
+                }
+                dual.nlp.jac_values(&x, &mut j2);
+                dual.nlp.hess_values(&x, 0.7, &lam, &mut h2);
+                for (a, b) in j1.iter().zip(&j2).chain(h1.iter().zip(&h2)) {
+                    assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "{s}: {a} vs {b}");
+                }
+                assert!(
+                    j2.iter().filter(|v| **v != 0.0).count() > nj / 4,
+                    "{s}: the point is too special"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn ipopt_derivative_checker_passes() {
         let mut ens = scen("quick_uw.toml");
         ens.n = 8;

@@ -120,6 +120,9 @@ pub struct Element {
     pub nrows: usize,
     /// Factor applied to each row.
     pub row_scale: Vec<f64>,
+    /// Local variables that enter nonlinearly: only their Jacobian columns change with x
+    /// (a variable with no second derivative has a constant first derivative).
+    jvars: Vec<usize>,
     /// Pairs (a, b) of local variables with a nonzero second derivative.
     hpairs: Vec<(usize, usize)>,
     /// Jacobian value slot per (row, local var).
@@ -327,7 +330,8 @@ pub struct ElementNlp {
     pub gl: Vec<f64>,
     /// Constraint upper bounds.
     pub gu: Vec<f64>,
-    /// Elements.
+    /// Elements (change them only before the first evaluation: the constant Jacobian
+    /// columns are cached then).
     pub elements: Vec<Element>,
     /// Objective factor.
     pub obj_scale: f64,
@@ -335,6 +339,11 @@ pub struct ElementNlp {
     jac_cols: Vec<usize>,
     hess_rows: Vec<usize>,
     hess_cols: Vec<usize>,
+    /// Jacobian values of the constant columns (computed at the first evaluation).
+    jac_const: Option<Vec<f64>>,
+    /// Use the models' closed-form state derivatives where they have them (default); false
+    /// takes dual numbers everywhere (the tests compare the two).
+    pub closed_form: bool,
     /// Called once per iteration with Ipopt's info; return false to stop.
     pub on_iter: Option<Box<dyn FnMut(&ipopt::IterInfo) -> bool>>,
 }
@@ -397,24 +406,22 @@ impl Builder {
     }
     /// Finish: compute sparsity structures.
     pub fn build(self, obj_scale: f64) -> ElementNlp {
-        let mut jmap = PairMap::default();
         let mut hmap = PairMap::default();
         let (mut jr, mut jc, mut hr, mut hc) = (vec![], vec![], vec![], vec![]);
         let mut elements = Vec::with_capacity(self.elements.len());
         for (kind, vars, row0, nrows, row_scale) in self.elements {
             assert!(vars.len() <= MAXV && nrows <= MAXR, "element too large");
             let hvars = kind.nonlinear_vars(&self.models, vars.len());
-            let mut jac_slot = vec![];
+            // every row belongs to one element, so Jacobian entries are never shared. Each
+            // element keeps its dense block, structural zeros included: measured (callgrind, UW
+            // vehicles), dropping them shrinks MUMPS' arrowhead work but its ordering then
+            // produces larger factors, 13% more instructions over the solves.
+            let mut jac_slot = Vec::with_capacity(nrows * vars.len());
             for r in 0..nrows {
                 for &v in &vars {
-                    let key = (row0 + r, v);
-                    let next = jr.len();
-                    let slot = *jmap.entry(key).or_insert_with(|| {
-                        jr.push(key.0);
-                        jc.push(key.1);
-                        next
-                    });
-                    jac_slot.push(slot);
+                    jac_slot.push(jr.len());
+                    jr.push(row0 + r);
+                    jc.push(v);
                 }
             }
             let mut hess_slot = vec![];
@@ -445,6 +452,7 @@ impl Builder {
                 row0,
                 nrows,
                 row_scale,
+                jvars: hvars,
                 hpairs,
                 jac_slot,
                 hess_slot,
@@ -464,6 +472,8 @@ impl Builder {
             jac_cols: jc,
             hess_rows: hr,
             hess_cols: hc,
+            jac_const: None,
+            closed_form: true,
             on_iter: None,
         }
     }
@@ -500,6 +510,72 @@ impl ElementNlp {
         let mut out = [0.0; MAXR];
         e.kind.eval(&self.models, self.h, &y, &mut out);
         out[..e.nrows.max(1)].to_vec()
+    }
+    /// The model of a dynamics element whose state derivatives are taken in closed form.
+    fn closed_form_model(&self, e: &Element) -> Option<&Model> {
+        match &e.kind {
+            Kind::Dynamics { plant, .. } if self.closed_form => Some(&self.models[*plant]),
+            _ => None,
+        }
+    }
+    /// Adds the Jacobian columns of the nonlinear local variables (`nonlinear`) or of the
+    /// others (constant columns) at scaled x to `v`.
+    fn jac_columns(&self, x: &[f64], v: &mut [f64], nonlinear: bool) {
+        let mut y = [0.0; MAXV];
+        let mut cols = [0usize; MAXV];
+        for e in self.elements.iter().filter(|e| !e.kind.is_objective()) {
+            let nv = e.vars.len();
+            let nc = if nonlinear {
+                cols[..e.jvars.len()].copy_from_slice(&e.jvars);
+                e.jvars.len()
+            } else {
+                let mut n = 0;
+                for k in (0..nv).filter(|k| !e.jvars.contains(k)) {
+                    cols[n] = k;
+                    n += 1;
+                }
+                n
+            };
+            if nc == 0 {
+                continue;
+            }
+            self.local(e, x, &mut y);
+            let mut nc = nc;
+            if let (true, Some(md)) = (nonlinear, self.closed_form_model(e)) {
+                // state columns in closed form: d(x_{t+1} - f)/dx = -df/dx
+                let nx = md.nx();
+                let mut jx = [0.0; MAXR * MAXR];
+                if md.state_jacobian(self.h, &y[..nx], &mut jx) {
+                    for &k in cols[..nc].iter().filter(|&&k| k < nx) {
+                        let sk = self.scale[e.vars[k]];
+                        for r in 0..nx {
+                            v[e.jac_slot[r * nv + k]] -= jx[r * nx + k] * sk * e.row_scale[r];
+                        }
+                    }
+                    let mut kept = 0;
+                    for i in 0..nc {
+                        if cols[i] >= nx {
+                            cols[kept] = cols[i];
+                            kept += 1;
+                        }
+                    }
+                    nc = kept;
+                }
+            }
+            let mut yd = [Dual64::from_re(0.0); MAXV];
+            for j in 0..nv {
+                yd[j] = Dual64::from_re(y[j]);
+            }
+            for &k in &cols[..nc] {
+                yd[k].eps = self.scale[e.vars[k]];
+                let mut out = [Dual64::from_re(0.0); MAXR];
+                e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
+                yd[k].eps = 0.0;
+                for r in 0..e.nrows {
+                    v[e.jac_slot[r * nv + k]] += out[r].eps * e.row_scale[r];
+                }
+            }
+        }
     }
     /// Jacobian in triplets (rows, cols) and gradient, at scaled x.
     pub fn jac_triplets(&self) -> (&[usize], &[usize]) {
@@ -578,38 +654,23 @@ impl ipopt::Nlp for ElementNlp {
         }
     }
     fn jac_values(&mut self, x: &[f64], v: &mut [f64]) {
-        v.iter_mut().for_each(|a| *a = 0.0);
-        let mut y = [0.0; MAXV];
-        for e in self.elements.iter().filter(|e| !e.kind.is_objective()) {
-            self.local(e, x, &mut y);
-            let nv = e.vars.len();
-            let mut yd = [Dual64::from_re(0.0); MAXV];
-            for j in 0..nv {
-                yd[j] = Dual64::from_re(y[j]);
-            }
-            // a dynamics row x_{t+1,r} - f_r depends on x_{t+1} through the identity: those
-            // columns are constant and need no dual pass
-            let ident0 = match &e.kind {
-                Kind::Dynamics { plant, ctrl } => {
-                    let md = &self.models[*plant];
-                    md.nx() + md.nu() + (*ctrl == CtrlMap::Relaxed) as usize
-                }
-                _ => nv,
-            };
-            for k in 0..ident0 {
-                yd[k].eps = self.scale[e.vars[k]];
-                let mut out = [Dual64::from_re(0.0); MAXR];
-                e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
-                yd[k].eps = 0.0;
-                for r in 0..e.nrows {
-                    v[e.jac_slot[r * nv + k]] += out[r].eps * e.row_scale[r];
-                }
-            }
-            for k in ident0..nv {
-                let r = k - ident0;
-                v[e.jac_slot[r * nv + k]] += self.scale[e.vars[k]] * e.row_scale[r];
+        // Columns of variables that enter linearly are constant (a dynamics row
+        // x_{t+1,r} - f_r in x_{t+1}, controls through a constant input matrix, sums):
+        // evaluated once, copied afterwards; only the nonlinear columns get dual passes.
+        if self.jac_const.is_none() {
+            let mut c = vec![0.0; v.len()];
+            self.jac_columns(x, &mut c, false);
+            if c.iter().all(|a| a.is_finite()) {
+                self.jac_const = Some(c);
+            } else {
+                v.iter_mut().for_each(|a| *a = 0.0);
+                self.jac_columns(x, v, false);
+                self.jac_columns(x, v, true);
+                return;
             }
         }
+        v.copy_from_slice(self.jac_const.as_deref().unwrap_or_default());
+        self.jac_columns(x, v, true);
     }
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
         v.iter_mut().for_each(|a| *a = 0.0);
@@ -618,10 +679,15 @@ impl ipopt::Nlp for ElementNlp {
             if e.hpairs.is_empty() {
                 continue;
             }
-            let weights: Vec<f64> = if e.kind.is_objective() {
-                vec![sigma * self.obj_scale]
+            let mut wbuf = [0.0; MAXR];
+            let weights = if e.kind.is_objective() {
+                wbuf[0] = sigma * self.obj_scale;
+                &wbuf[..1]
             } else {
-                (0..e.nrows).map(|r| lambda[e.row0 + r] * e.row_scale[r]).collect()
+                for r in 0..e.nrows {
+                    wbuf[r] = lambda[e.row0 + r] * e.row_scale[r];
+                }
+                &wbuf[..e.nrows]
             };
             if weights.iter().all(|w| *w == 0.0) {
                 continue;
@@ -632,7 +698,17 @@ impl ipopt::Nlp for ElementNlp {
             for j in 0..nv {
                 yd[j] = HyperDual64::from_re(y[j]);
             }
+            let mut hx = [0.0; MAXR * MAXR];
+            let nxc = match self.closed_form_model(e) {
+                Some(md) if md.state_hessian(self.h, &y[..md.nx()], weights, &mut hx) => md.nx(),
+                _ => 0,
+            };
             for (slot, &(a, b)) in e.hpairs.iter().enumerate() {
+                if a < nxc && b < nxc {
+                    // closed form: d2 (x_{t+1} - f) = -d2 f
+                    v[e.hess_slot[slot]] -= hx[a * nxc + b] * self.scale[e.vars[a]] * self.scale[e.vars[b]];
+                    continue;
+                }
                 yd[a].eps1 = self.scale[e.vars[a]];
                 yd[b].eps2 = self.scale[e.vars[b]];
                 let mut out = [HyperDual64::from_re(0.0); MAXR];

@@ -143,6 +143,13 @@ pub const MODEL_DOCS: [ModelDoc; 4] = [
 
 /// (a, b) = (sqrt(1 - (h w)^2), h w): the entries of F(w).
 #[inline]
+/// F entries (a, b) = (sqrt(1 - b^2), beta pi) and da/dpi, d2a/dpi2, with beta = h / J.
+fn f_derivs(beta: f64, pi: f64) -> (f64, f64, f64, f64) {
+    let b = beta * pi;
+    let a = (1.0 - b * b).sqrt();
+    (a, b, -b * beta / a, -beta * beta / (a * a * a))
+}
+
 fn f_entries<T: Scalar>(h: f64, w: T) -> (T, T) {
     let b = w * h;
     ((T::one() - b * b).sqrt(), b)
@@ -464,6 +471,88 @@ impl Model {
                     out[i] = v;
                 }
             }
+        }
+    }
+
+    /// Hand-written state Jacobian of [`Model::step`]: `jac[r * nx + k]` = d f_r / d x_k
+    /// (row-major, nx x nx), for the models whose step is a short closed form (satellite,
+    /// underwater vehicle). The control enters through a constant input matrix, so these are
+    /// all the derivatives of f that change with the point. Returns false for the other models
+    /// (their derivatives come from dual numbers). Checked against the dual-number derivatives.
+    pub fn state_jacobian(&self, h: f64, x: &[f64], jac: &mut [f64]) -> bool {
+        let Some((beta, ip)) = self.closed_form(h) else {
+            return false;
+        };
+        let (nx, c, s, pi) = (self.nx(), x[0], x[1], x[ip]);
+        jac[..nx * nx].iter_mut().for_each(|v| *v = 0.0);
+        let (a, b, a1, _) = f_derivs(beta, pi);
+        let mut set = |r: usize, k: usize, v: f64| jac[r * nx + k] = v;
+        set(0, 0, a);
+        set(0, 1, -b);
+        set(0, ip, c * a1 - s * beta);
+        set(1, 0, b);
+        set(1, 1, a);
+        set(1, ip, s * a1 + c * beta);
+        set(ip, ip, 1.0);
+        if let Model::UwVehicle { .. } = self {
+            let (v1, v2) = (x[5], x[6]);
+            set(2, 0, h * v1);
+            set(2, 1, -h * v2);
+            set(2, 2, 1.0);
+            set(2, 5, h * c);
+            set(2, 6, -h * s);
+            set(3, 0, h * v2);
+            set(3, 1, h * v1);
+            set(3, 3, 1.0);
+            set(3, 5, h * s);
+            set(3, 6, h * c);
+            set(5, 4, a1 * v1 + beta * v2);
+            set(5, 5, a);
+            set(5, 6, b);
+            set(6, 4, -beta * v1 + a1 * v2);
+            set(6, 5, -b);
+            set(6, 6, a);
+        }
+        true
+    }
+
+    /// Hand-written weighted state Hessian of [`Model::step`]: `hess[a * nx + b]` =
+    /// sum_r w_r d2 f_r / dx_a dx_b (symmetric, nx x nx), for the same models as
+    /// [`Model::state_jacobian`]; false for the others.
+    pub fn state_hessian(&self, h: f64, x: &[f64], w: &[f64], hess: &mut [f64]) -> bool {
+        let Some((beta, ip)) = self.closed_form(h) else {
+            return false;
+        };
+        let (nx, c, s, pi) = (self.nx(), x[0], x[1], x[ip]);
+        hess[..nx * nx].iter_mut().for_each(|v| *v = 0.0);
+        let (_, _, a1, a2) = f_derivs(beta, pi);
+        let mut set = |i: usize, j: usize, v: f64| {
+            hess[i * nx + j] = v;
+            hess[j * nx + i] = v;
+        };
+        set(0, ip, w[0] * a1 + w[1] * beta);
+        set(1, ip, -w[0] * beta + w[1] * a1);
+        let mut pp = w[0] * c + w[1] * s;
+        if let Model::UwVehicle { .. } = self {
+            let (v1, v2) = (x[5], x[6]);
+            pp += w[5] * v1 + w[6] * v2;
+            set(0, 5, w[2] * h);
+            set(0, 6, w[3] * h);
+            set(1, 5, w[3] * h);
+            set(1, 6, -w[2] * h);
+            set(4, 5, w[5] * a1 - w[6] * beta);
+            set(4, 6, w[5] * beta + w[6] * a1);
+        }
+        set(ip, ip, a2 * pp);
+        true
+    }
+
+    /// (h / J, index of pi) for the models with closed-form derivatives.
+    fn closed_form(&self, h: f64) -> Option<(f64, usize)> {
+        match self {
+            Model::Satellite { inertia } => Some((h / inertia, 2)),
+            Model::UwVehicle { inertia, .. } => Some((h / inertia, 4)),
+            _ => None,
         }
     }
 
