@@ -28,7 +28,14 @@ def build(h, n, relaxed, mask=None):
         o = i * nvp
         c, s, p = Xm[o, :n], Xm[o + 1, :n], Xm[o + 2, :n]
         cn, sn, pn = Xm[o, 1:], Xm[o + 1, 1:], Xm[o + 2, 1:]
-        if relaxed:
+        if relaxed and FORM == "perspective":
+            # the other reference run of the notes: u itself a variable, |u| <= TMAX w, cost u^2/(2w)
+            u, w = Xm[o + 3, :n], Xm[o + 4, :n]
+            J += ca.sum2(u * u / (2 * w) / TMAX**2)
+            g += [u - TMAX * w, -u - TMAX * w]
+            lbg += [-np.inf * np.ones(2 * n)]
+            ubg += [np.zeros(2 * n)]
+        elif relaxed:
             v, w = Xm[o + 3, :n], Xm[o + 4, :n]
             u = w * v
             J += ca.sum2(w * v * v / 2 / TMAX**2)
@@ -108,7 +115,7 @@ def run(h):
     x2 = np.zeros((nv2, n + 1))
     for i in range(2):
         x2[i * 4:i * 4 + 3] = xr[i * 5:i * 5 + 3]
-        u = xr[i * 5 + 3] * xr[i * 5 + 4]
+        u = xr[i * 5 + 3] * (xr[i * 5 + 4] if FORM == "bilinear" else 1.0)
         x2[i * 4 + 3, :n] = np.where(mask[:, i], np.clip(u[:n] / np.maximum(w[:, i], 1e-3), -TMAX, TMAX), 0.0)
     r2 = S2(x0=x2.flatten(order="F"), lbx=lbx2, ubx=ubx2, lbg=lbg2, ubg=ubg2)
     wall = time.perf_counter() - t0
@@ -129,17 +136,22 @@ def run(h):
             row += ["0", "0"]
             rows.append(",".join(row))
         open(CSV, "w").write("\n".join(rows) + "\n")
-    print(f"casadi {ca.__version__} h={h} N={n}: total {wall:.3f} s | relax {st_relax} {it_relax} it | "
+    print(f"casadi {ca.__version__} {FORM} h={h} N={n}: total {wall:.3f} s | relax {st_relax} {it_relax} it | "
           f"schedule {S2.stats()['return_status']} {S2.stats()['iter_count']} it | cost {cost:.9e} bound {bound:.9e}")
 
 
 CSV = None
+FORM = "bilinear"
 
 if __name__ == "__main__":
     args = sys.argv[1:]
     if "--csv" in args:
         k = args.index("--csv")
         CSV = args[k + 1]
+        del args[k:k + 2]
+    if "--form" in args:
+        k = args.index("--form")
+        FORM = args[k + 1]
         del args[k:k + 2]
     for h in [float(a) for a in args] or [0.5, 0.1]:
         run(h)
