@@ -240,6 +240,13 @@ impl Nlp for Lsq {
     }
 }
 
+/// Tikhonov weight of the multiplier least squares: none. A term eps |y|^2 biases the
+/// multipliers, and the bias grows with the conditioning of the adjoint chain, i.e. with N
+/// (satellite pair, N = 100,000: eps = 1e-12 left a relative residual of 1.2e-3 at a one-step
+/// activation and failed a converged solution; 1e-15 left 1.2e-6; 0 leaves 4e-10). Ipopt
+/// regularizes a singular E^T E inside its step computation, which does not bias the result.
+const LSQ_TIKHONOV: f64 = 0.0;
+
 /// Which certificate to reconstruct.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Which {
@@ -356,7 +363,7 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
         row_var.push(k);
     }
     let ny = m + bmult.len();
-    let mut lsq = Lsq::new(ny, rows, rhs, ylo, yhi, 1e-12);
+    let mut lsq = Lsq::new(ny, rows, rhs, ylo, yhi, LSQ_TIKHONOV);
     let y0 = vec![0.0; ny];
     let opts = vec![
         ("tol".to_string(), OptValue::Num(1e-14)),
@@ -647,5 +654,35 @@ pub fn certificate_b(ens: &Ensemble, traj: &Trajectory) -> Certificate {
         meaning:
             "met by EVERY feasible multiplexed trajectory (paper-notes item 1): it proves nothing about optimality"
                 .into(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A consistent least-squares system shaped like an adjoint chain (y_q - y_{q+1} = 1, y_0 = 0,
+    /// so y_q = -q): the reconstruction must fit it exactly however long the chain is. A
+    /// Tikhonov term in the objective fails this (residuals grow with the chain's length).
+    #[test]
+    fn least_squares_fits_a_long_chain_without_bias() {
+        let n = 20_000;
+        let mut rows = vec![vec![(0, 1.0)]];
+        let mut rhs = vec![0.0];
+        for q in 0..n - 1 {
+            rows.push(vec![(q, 1.0), (q + 1, -1.0)]);
+            rhs.push(1.0);
+        }
+        let mut lsq = Lsq::new(n, rows, rhs, vec![-1e20; n], vec![1e20; n], LSQ_TIKHONOV);
+        let opts = vec![
+            ("tol".to_string(), OptValue::Num(1e-14)),
+            ("hessian_constant".into(), OptValue::Str("yes".into())),
+        ];
+        let sol = ipopt::solve(&mut lsq, &vec![0.0; n], &opts, &ipopt::LogTarget::default()).unwrap();
+        let worst = (0..lsq.nrows())
+            .map(|q| lsq.residual(&sol.x, q).abs())
+            .fold(0.0, f64::max);
+        assert!(worst <= 1e-9, "largest residual {worst}");
+        assert!((sol.x[n - 1] + (n - 1) as f64).abs() <= 1e-6 * n as f64);
     }
 }
