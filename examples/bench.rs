@@ -1,4 +1,5 @@
-//! Benchmark (not a test): `cargo run --release --example bench [-- --quick]`.
+//! Benchmark (not a test): `cargo run --release --example bench [-- --quick] [-- --methods]`
+//! (`--methods` adds the z-state NLP and the MPCC homotopy on the paper scenarios: minutes).
 //!
 //! Prints, per scenario and phase: Ipopt iterations, iterations with inertia corrections,
 //! wall time, time per iteration, time per iteration per step, the share of our callbacks,
@@ -34,7 +35,7 @@ fn fleet(m: usize) -> String {
 /// Run `mux-ocp solve` and return (exit code, JSON, peak RSS in MiB, wall seconds).
 /// The child is reaped with wait4 (which also gives its peak RSS).
 #[allow(clippy::zombie_processes)]
-fn run(bin: &Path, scen: &Path, out: &Path) -> (i32, serde_json::Value, f64, f64) {
+fn run(bin: &Path, scen: &Path, out: &Path, extra: &[&str]) -> (i32, serde_json::Value, f64, f64) {
     let t0 = Instant::now();
     let child = std::process::Command::new(bin)
         .args([
@@ -45,6 +46,7 @@ fn run(bin: &Path, scen: &Path, out: &Path) -> (i32, serde_json::Value, f64, f64
             "--json",
             "--quiet",
         ])
+        .args(extra)
         .stdout(std::process::Stdio::piped())
         .spawn()
         .expect("spawn mux-ocp");
@@ -172,6 +174,7 @@ impl Nlp for Floor {
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
+    let methods = std::env::args().any(|a| a == "--methods");
     let bin = PathBuf::from(std::env::var("MUX_OCP_BIN").unwrap_or_else(|_| "target/release/mux-ocp".into()));
     assert!(
         bin.exists(),
@@ -180,40 +183,39 @@ fn main() {
     );
     let dir = std::env::temp_dir().join(format!("mux-ocp-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let mut cases: Vec<(String, PathBuf)> = vec![
-        (
-            "two_satellites (paper, N=1170)".into(),
-            PathBuf::from("scenarios/two_satellites.toml"),
-        ),
-        (
-            "two_uw_vehicles (paper, N=540)".into(),
-            PathBuf::from("scenarios/two_uw_vehicles.toml"),
-        ),
+    let paper = [
+        ("two_satellites (paper, N=1170)", "scenarios/two_satellites.toml"),
+        ("two_uw_vehicles (paper, N=540)", "scenarios/two_uw_vehicles.toml"),
     ];
+    let mut cases: Vec<(String, PathBuf, Vec<&str>)> = paper
+        .iter()
+        .map(|(n, p)| (n.to_string(), PathBuf::from(p), vec![]))
+        .collect();
+    if methods {
+        // the paper's z-state NLP and the MPCC homotopy on the paper scenarios (slow: minutes)
+        for m in ["zstate", "mpcc"] {
+            for (n, p) in paper {
+                cases.push((format!("{n} --method {m}"), PathBuf::from(p), vec!["--method", m]));
+            }
+        }
+    }
     let ns: &[usize] = if quick { &[1000, 10000] } else { &[1000, 10000, 100000] };
     for &n in ns {
         let p = dir.join(format!("sat_pair_{n}.toml"));
         std::fs::write(&p, sat_pair(n)).unwrap();
-        cases.push((format!("satellite pair N={n}"), p));
+        cases.push((format!("satellite pair N={n}"), p, vec![]));
     }
     for m in [2, 4, 8, 16] {
         let p = dir.join(format!("fleet_{m}.toml"));
         std::fs::write(&p, fleet(m)).unwrap();
-        cases.push((format!("fleet M={m} N=1000"), p));
+        cases.push((format!("fleet M={m} N=1000"), p, vec![]));
     }
     println!(
         "| scenario | phase | iterations | inertia corr. | wall [s] | ms/iter | us/iter/step | callbacks | run wall [s] | peak RSS [MiB] | status | gap |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
-    for (name, p) in &cases {
-        let (code, v, rss, wall) = run(&bin, p, &dir.join("out"));
-        let n = v["primal"]["multiplex_worst_step"]
-            .as_u64()
-            .map(|_| ())
-            .and(v["phases"].as_array().map(|_| ()))
-            .map(|_| 0)
-            .unwrap_or(0);
-        let _ = n;
+    for (name, p, extra) in &cases {
+        let (code, v, rss, wall) = run(&bin, p, &dir.join("out"), extra);
         let steps: f64 = mux_ocp::scenario::load(p).map(|e| e.n as f64).unwrap_or(f64::NAN);
         for ph in v["phases"].as_array().into_iter().flatten() {
             let it = ph["iterations"].as_f64().unwrap_or(0.0);
@@ -243,7 +245,7 @@ fn main() {
                 },
                 wall,
                 rss,
-                v["status"].as_str().unwrap_or("?"),
+                ph["status"].as_str().unwrap_or("?"),
                 v["gap"]
                     .as_f64()
                     .map(|g| format!("{g:.1e}"))
@@ -251,9 +253,17 @@ fn main() {
             );
         }
         println!(
-            "| {name} | verify | | | {:.3} | | | | | | {} | |",
+            "| {name} | verify | | | {:.3} | | | | | | {} (objective {}, multiplex_violation {}) | |",
             v["verify"]["wall_seconds"].as_f64().unwrap_or(f64::NAN),
-            v["verify"]["verdict"].as_str().unwrap_or("-")
+            v["verify"]["verdict"].as_str().unwrap_or("-"),
+            v["objective"]
+                .as_f64()
+                .map(|g| format!("{g:.6e}"))
+                .unwrap_or_else(|| "-".into()),
+            v["multiplex_violation"]
+                .as_f64()
+                .map(|g| format!("{g:.1e}"))
+                .unwrap_or_else(|| "-".into()),
         );
     }
     println!("\nFloor: Ipopt 3.11 + MUMPS through this binding, banded double integrators (exact derivatives)\n");
