@@ -53,7 +53,8 @@ pub struct Primal {
     pub steps_over_m: usize,
     /// sum_t z(U_t) with the paper's z on physical controls.
     pub z_sum: [f64; 2],
-    /// Cost recomputed: running costs sum_t sum_i (r u^2 + q x^2) / 2, plus terminal costs.
+    /// Cost recomputed: running costs sum_t sum_i (r u^2 + q x^2) / 2 (relaxed trajectories:
+    /// r u^2 / (2 w), the perspective cost), plus terminal costs.
     pub cost: f64,
     /// Number of schedule changes.
     pub switches: usize,
@@ -141,8 +142,15 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
                         };
                     }
                 }
-                cost += crate::plant::cost::control_cost(&p.r, &traj.u[i][t])
-                    + crate::plant::cost::state_cost(&p.q, &x[md.euclid_offset()..]);
+                // a relaxed trajectory (u = w v) is charged the perspective cost w l(v) =
+                // l(u) / w that its NLP minimizes (0 where w = 0, which forces u = 0)
+                let lu = crate::plant::cost::control_cost(&p.r, &traj.u[i][t]);
+                let lu = match &traj.w {
+                    Some(w) if w[i][t] > 0.0 => lu / w[i][t],
+                    Some(_) => 0.0,
+                    None => lu,
+                };
+                cost += lu + crate::plant::cost::state_cost(&p.q, &x[md.euclid_offset()..]);
                 if let Some(r) = p.control_ball {
                     let n = traj.u[i][t].iter().map(|u| u * u).sum::<f64>().sqrt();
                     cbv = cbv.max(n - r);

@@ -227,3 +227,21 @@ fn control_ball_and_mpcc_m_of_m() {
     assert_eq!(j["method"], "mpcc");
     assert!(!j["phases"].as_array().unwrap().is_empty());
 }
+
+#[test]
+fn relax_method_reports_the_perspective_cost_it_minimized() {
+    // the relaxed file's cost is w l(v) = l(u)/w, so its objective is the bound itself and
+    // verify recomputes the same figure from the CSV (with the w columns)
+    let t = Tmp::new("relaxcost");
+    let o = solve(
+        &scenario("quick_uw.toml"),
+        &t.0,
+        &["--method", "relax", "--json", "--quiet", "--no-verify"],
+    );
+    let j = json(&o);
+    let (lb, obj) = (j["lower_bound"].as_f64().unwrap(), j["objective"].as_f64().unwrap());
+    assert!((obj - lb).abs() <= 1e-9 * lb, "objective {obj} vs bound {lb}");
+    let v = run(&["verify", t.path("quick_uw.csv").to_str().unwrap(), "--json"]);
+    let cost = json(&v)["primal"]["cost"].as_f64().unwrap();
+    assert!((cost - lb).abs() <= 1e-9 * lb, "verify cost {cost} vs bound {lb}");
+}
