@@ -145,6 +145,17 @@ pub fn solve_phase(
         // its "acceptable" level; a bound needs a converged solve, so that exit is disabled
         options.push(("acceptable_iter".into(), OptValue::Int(0)));
     }
+    if matches!(form, Formulation::Relax | Formulation::Schedule(_))
+        && !options.iter().any(|(k, _)| k == "min_refinement_steps")
+    {
+        // the well-posed formulations need no forced iterative-refinement step (Ipopt still
+        // refines when a residual is too large): callgrind, 12.6% fewer instructions on the
+        // paper satellites, 7% on the vehicles, the same iterations and objectives on every
+        // shipped scenario and benchmark case. Not for zstate/mpcc: their degenerate systems
+        // need it (MPCC on 2 of 3 satellites, 20 s maneuver: 3617 iterations and 111 s without
+        // it, 616 and 6 s with it)
+        options.push(("min_refinement_steps".into(), OptValue::Int(0)));
+    }
     if warm {
         for (k, v) in [
             ("mu_init", OptValue::Num(1e-6)),
