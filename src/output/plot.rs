@@ -80,6 +80,30 @@ fn line<'a, 'b: 'a>(
     Ok(())
 }
 
+/// A time-series panel: caption, time axis [0, tmax] in seconds, y axis over lo..hi labelled
+/// `ydesc`.
+fn time_chart<'a, 'b: 'a>(
+    area: &'a DrawingArea<SVGBackend<'b>, plotters::coord::Shift>,
+    caption: impl AsRef<str>,
+    ydesc: &str,
+    tmax: f64,
+    (lo, hi): (f64, f64),
+) -> PlotResult<Chart2d<'a, 'b>> {
+    let mut ch = ChartBuilder::on(area)
+        .caption(caption.as_ref(), ("sans-serif", 16))
+        .margin(8)
+        .x_label_area_size(30)
+        .y_label_area_size(90)
+        .build_cartesian_2d(0.0..tmax, lo..hi)
+        .map_err(err)?;
+    ch.configure_mesh()
+        .x_desc("time [s]")
+        .y_desc(ydesc)
+        .draw()
+        .map_err(err)?;
+    Ok(ch)
+}
+
 /// The legend box every figure uses.
 fn legend<'a, 'b: 'a>(ch: &mut Chart2d<'a, 'b>) -> PlotResult<()> {
     ch.configure_series_labels()
@@ -173,30 +197,22 @@ pub fn controls(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 range((0..n).flat_map(|t| traj.u[i][t].clone())),
                 p.ulo.iter().chain(p.uhi.iter()).copied(),
             );
-            let mut ch = ChartBuilder::on(&panels[i])
-                .caption(
-                    format!(
-                        "{} controls (bounds: {}; dashed when in view)",
-                        p.name,
-                        names
-                            .iter()
-                            .enumerate()
-                            .map(|(k, nm)| format!("{nm} in [{}, {}]", p.ulo[k], p.uhi[k]))
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                    ("sans-serif", 16),
-                )
-                .margin(8)
-                .x_label_area_size(30)
-                .y_label_area_size(90)
-                .build_cartesian_2d(0.0..tmax, lo..hi)
-                .map_err(err)?;
-            ch.configure_mesh()
-                .x_desc("time [s]")
-                .y_desc("control (units in legend)")
-                .draw()
-                .map_err(err)?;
+            let mut ch = time_chart(
+                &panels[i],
+                format!(
+                    "{} controls (bounds: {}; dashed when in view)",
+                    p.name,
+                    names
+                        .iter()
+                        .enumerate()
+                        .map(|(k, nm)| format!("{nm} in [{}, {}]", p.ulo[k], p.uhi[k]))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+                "control (units in legend)",
+                tmax,
+                (lo, hi),
+            )?;
             for (k, nm) in names.iter().enumerate() {
                 let c = color(i * 7 + k);
                 // a step function: u_t holds on [t h, (t+1) h)
@@ -254,21 +270,13 @@ pub fn states(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .copied()
                 .filter(|v| v.is_finite());
             let (lo, hi) = with_bounds(range(vals), bounds);
-            let mut ch = ChartBuilder::on(&panels[i])
-                .caption(
-                    format!("{} states (bounds dashed when in view)", p.name),
-                    ("sans-serif", 16),
-                )
-                .margin(8)
-                .x_label_area_size(30)
-                .y_label_area_size(90)
-                .build_cartesian_2d(0.0..tmax, lo..hi)
-                .map_err(err)?;
-            ch.configure_mesh()
-                .x_desc("time [s]")
-                .y_desc("state (units in legend)")
-                .draw()
-                .map_err(err)?;
+            let mut ch = time_chart(
+                &panels[i],
+                format!("{} states (bounds dashed when in view)", p.name),
+                "state (units in legend)",
+                tmax,
+                (lo, hi),
+            )?;
             for (k, nm) in names.iter().enumerate() {
                 let c = color(i * 7 + k);
                 line(
@@ -348,18 +356,7 @@ pub fn group(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .map(|&i| unwrapped_angle(&traj.x[i]).iter().map(|a| a.to_degrees()).collect())
                 .collect();
             let (lo, hi) = range(angles.iter().flatten().copied());
-            let mut ch = ChartBuilder::on(&panels[k])
-                .caption("attitude angle", ("sans-serif", 16))
-                .margin(8)
-                .x_label_area_size(30)
-                .y_label_area_size(70)
-                .build_cartesian_2d(0.0..tmax, lo..hi)
-                .map_err(err)?;
-            ch.configure_mesh()
-                .x_desc("time [s]")
-                .y_desc("angle [deg]")
-                .draw()
-                .map_err(err)?;
+            let mut ch = time_chart(&panels[k], "attitude angle", "angle [deg]", tmax, (lo, hi))?;
             for (j, &i) in planar.iter().enumerate() {
                 let c = color(i * 7);
                 line(
@@ -458,18 +455,13 @@ pub fn group(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 })
                 .collect();
             let (lo, hi) = range(errs.iter().flatten().copied().chain([0.0]));
-            let mut ch = ChartBuilder::on(&panels[k])
-                .caption("attitude error |log(R_f^T R_t)|", ("sans-serif", 16))
-                .margin(8)
-                .x_label_area_size(30)
-                .y_label_area_size(70)
-                .build_cartesian_2d(0.0..tmax, lo..hi)
-                .map_err(err)?;
-            ch.configure_mesh()
-                .x_desc("time [s]")
-                .y_desc("error [deg]")
-                .draw()
-                .map_err(err)?;
+            let mut ch = time_chart(
+                &panels[k],
+                "attitude error |log(R_f^T R_t)|",
+                "error [deg]",
+                tmax,
+                (lo, hi),
+            )?;
             for (j, &i) in so3.iter().enumerate() {
                 let c = color(i * 7);
                 line(
@@ -513,18 +505,13 @@ pub fn adjoint_plot(ens: &Ensemble, path: &Path) -> PlotResult<String> {
         root.fill(&WHITE).map_err(err)?;
         let (a, b) = root.split_vertically(400);
         let (lo, hi) = range(xi_cols.iter().flat_map(|&k| rows.iter().map(move |r| num(r, k))));
-        let mut ch = ChartBuilder::on(&a)
-            .caption("Euclidean adjoints xi (certificate C)", ("sans-serif", 16))
-            .margin(8)
-            .x_label_area_size(30)
-            .y_label_area_size(90)
-            .build_cartesian_2d(0.0..tmax, lo..hi)
-            .map_err(err)?;
-        ch.configure_mesh()
-            .x_desc("time [s]")
-            .y_desc("xi [cost / state unit]")
-            .draw()
-            .map_err(err)?;
+        let mut ch = time_chart(
+            &a,
+            "Euclidean adjoints xi (certificate C)",
+            "xi [cost / state unit]",
+            tmax,
+            (lo, hi),
+        )?;
         for (j, &k) in xi_cols.iter().enumerate() {
             let c = color(j * 5);
             line(
@@ -537,21 +524,13 @@ pub fn adjoint_plot(ens: &Ensemble, path: &Path) -> PlotResult<String> {
         }
         legend(&mut ch)?;
         let (lo, hi) = range(rows.iter().map(|r| num(r, g)).chain([0.0]));
-        let mut ch = ChartBuilder::on(&b)
-            .caption(
-                "switching gain (> 0: driving another plant pays, first order)",
-                ("sans-serif", 16),
-            )
-            .margin(8)
-            .x_label_area_size(30)
-            .y_label_area_size(90)
-            .build_cartesian_2d(0.0..tmax, lo..hi)
-            .map_err(err)?;
-        ch.configure_mesh()
-            .x_desc("time [s]")
-            .y_desc("gain [cost]")
-            .draw()
-            .map_err(err)?;
+        let mut ch = time_chart(
+            &b,
+            "switching gain (> 0: driving another plant pays, first order)",
+            "gain [cost]",
+            tmax,
+            (lo, hi),
+        )?;
         line(
             &mut ch,
             rows.iter().enumerate().map(|(i, r)| (t[i], num(r, g))),
