@@ -195,14 +195,7 @@ fn missing_file_and_bad_method_and_bad_option() {
     assert_eq!(code(&o), 2);
     assert!(stderr(&o).contains("/nonexistent/x.toml"));
     let t = Tmp::new("bad-method");
-    let o = run(&[
-        "solve",
-        scenario("quick_satellites.toml").to_str().unwrap(),
-        "--method",
-        "magic",
-        "--out-dir",
-        t.0.to_str().unwrap(),
-    ]);
+    let o = solve(&scenario("quick_satellites.toml"), &t.0, &["--method", "magic"]);
     assert_eq!(code(&o), 2);
     assert!(stderr(&o).contains("magic") && stderr(&o).contains("pipeline"));
     let p = t.path("opt.toml");

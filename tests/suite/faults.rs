@@ -12,16 +12,7 @@ fn with_solver(t: &Tmp, name: &str, extra: &str) -> std::path::PathBuf {
 fn max_iter_ends_with_its_status_and_writes_the_iterate() {
     let t = Tmp::new("maxiter");
     let p = with_solver(&t, "mi", "\n[solver]\nmax_iter = 2\n");
-    let o = run(&[
-        "solve",
-        p.to_str().unwrap(),
-        "--method",
-        "zstate",
-        "--out-dir",
-        t.0.to_str().unwrap(),
-        "--json",
-        "--quiet",
-    ]);
+    let o = solve(&p, &t.0, &["--method", "zstate", "--json", "--quiet"]);
     assert_eq!(code(&o), 1, "{}", stderr(&o));
     let j = json(&o);
     assert_eq!(j["status"], "max_iter");

@@ -3,15 +3,7 @@ use crate::util::*;
 #[test]
 fn pipeline_solves_quick_satellites_multiplexed_and_verified() {
     let t = Tmp::new("solve-sat");
-    let out = t.0.to_str().unwrap();
-    let o = run(&[
-        "solve",
-        scenario("quick_satellites.toml").to_str().unwrap(),
-        "--out-dir",
-        out,
-        "--json",
-        "--quiet",
-    ]);
+    let o = solve(&scenario("quick_satellites.toml"), &t.0, &["--json", "--quiet"]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let j = json(&o);
     assert_eq!(j["status"], "solved");
@@ -82,16 +74,11 @@ fn pipeline_solves_quick_uw_on_se2() {
 #[test]
 fn zstate_runs_and_reports_honestly() {
     let t = Tmp::new("zstate");
-    let o = run(&[
-        "solve",
-        scenario("quick_satellites.toml").to_str().unwrap(),
-        "--method",
-        "zstate",
-        "--out-dir",
-        t.0.to_str().unwrap(),
-        "--json",
-        "--quiet",
-    ]);
+    let o = solve(
+        &scenario("quick_satellites.toml"),
+        &t.0,
+        &["--method", "zstate", "--json", "--quiet"],
+    );
     let j = json(&o);
     assert_eq!(j["method"], "zstate");
     // whatever Ipopt says, the exit code follows the measured multiplexing, never z_N
@@ -118,14 +105,7 @@ fn same_scenario_gives_byte_identical_csv() {
 #[test]
 fn schedule_method_keeps_inactive_controls_exactly_zero() {
     let t = Tmp::new("schedule");
-    let out = t.0.to_str().unwrap();
-    let o = run(&[
-        "solve",
-        scenario("quick_satellites.toml").to_str().unwrap(),
-        "--out-dir",
-        out,
-        "--quiet",
-    ]);
+    let o = solve(&scenario("quick_satellites.toml"), &t.0, &["--quiet"]);
     assert_eq!(code(&o), 0);
     // hand-made schedule: alternate every 10 steps
     let (h, mut rows) = read_csv(&t.path("quick_satellites.csv"));
@@ -142,18 +122,18 @@ fn schedule_method_keeps_inactive_controls_exactly_zero() {
     }
     let sched = t.path("sched.csv");
     write_csv(&sched, &h, &rows);
-    let o = run(&[
-        "solve",
-        scenario("quick_satellites.toml").to_str().unwrap(),
-        "--method",
-        "schedule",
-        "--schedule",
-        sched.to_str().unwrap(),
-        "--out-dir",
-        t.path("s").to_str().unwrap(),
-        "--json",
-        "--quiet",
-    ]);
+    let o = solve(
+        &scenario("quick_satellites.toml"),
+        &t.path("s"),
+        &[
+            "--method",
+            "schedule",
+            "--schedule",
+            sched.to_str().unwrap(),
+            "--json",
+            "--quiet",
+        ],
+    );
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let (h2, rows2) = read_csv(&t.path("s/quick_satellites.csv"));
     for (t, r) in rows2.iter().enumerate().take(100) {
@@ -212,17 +192,11 @@ fn control_ball_and_mpcc_m_of_m() {
             .replace("duration = 90.0", "duration = 20.0"),
     )
     .unwrap();
-    let o = run(&[
-        "solve",
-        p.to_str().unwrap(),
-        "--method",
-        "mpcc",
-        "--out-dir",
-        t.path("m").to_str().unwrap(),
-        "--json",
-        "--quiet",
-        "--no-verify",
-    ]);
+    let o = solve(
+        &p,
+        &t.path("m"),
+        &["--method", "mpcc", "--json", "--quiet", "--no-verify"],
+    );
     let j = json(&o);
     assert_eq!(j["method"], "mpcc");
     assert!(!j["phases"].as_array().unwrap().is_empty());
