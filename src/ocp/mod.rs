@@ -562,6 +562,9 @@ impl ElementNlp {
                     nc = kept;
                 }
             }
+            if nc == 0 {
+                continue;
+            }
             let mut yd = [Dual64::from_re(0.0); MAXV];
             for j in 0..nv {
                 yd[j] = Dual64::from_re(y[j]);
@@ -694,15 +697,18 @@ impl ipopt::Nlp for ElementNlp {
             }
             self.local(e, x, &mut y);
             let nv = e.vars.len();
-            let mut yd = [HyperDual64::from_re(0.0); MAXV];
-            for j in 0..nv {
-                yd[j] = HyperDual64::from_re(y[j]);
-            }
             let mut hx = [0.0; MAXR * MAXR];
             let nxc = match self.closed_form_model(e) {
                 Some(md) if md.state_hessian(self.h, &y[..md.nx()], weights, &mut hx) => md.nx(),
                 _ => 0,
             };
+            let mut yd = [HyperDual64::from_re(0.0); MAXV];
+            // hyper-duals only for the pairs the closed form does not cover (the relaxed w v)
+            if e.hpairs.iter().any(|&(a, b)| a >= nxc || b >= nxc) {
+                for j in 0..nv {
+                    yd[j] = HyperDual64::from_re(y[j]);
+                }
+            }
             for (slot, &(a, b)) in e.hpairs.iter().enumerate() {
                 if a < nxc && b < nxc {
                     // closed form: d2 (x_{t+1} - f) = -d2 f
