@@ -336,6 +336,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         ipopt: ipopt_options(&ens, a.time_limit)?,
         log: crate::ipopt::LogTarget {
             file: a.ipopt_log.clone(),
+            label: String::new(),
         },
         quiet: a.quiet,
     };
@@ -356,6 +357,10 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     };
     std::fs::create_dir_all(&a.out_dir)
         .map_err(|e| input(format!("{}: cannot create output folder: {e}", a.out_dir.display())))?;
+    if let Some(l) = &a.ipopt_log {
+        // every phase appends its log to this file; start it empty
+        std::fs::File::create(l).map_err(|e| input(format!("--ipopt-log {}: cannot write: {e}", l.display())))?;
+    }
     if !a.quiet {
         eprintln!(
             "mux-ocp: solving {} ({} plants, N = {}, h = {}) with method {method}",

@@ -334,8 +334,43 @@ extern "C" fn cb_iter(
 /// Where Ipopt's own output goes.
 #[derive(Debug, Clone, Default)]
 pub struct LogTarget {
-    /// A file that receives Ipopt's full output (print level 5).
+    /// A file that receives Ipopt's full output (print level 5). Each solve's log is appended
+    /// (Ipopt itself would truncate the file at every solve), under a header naming `label`.
     pub file: Option<std::path::PathBuf>,
+    /// What this solve is (e.g. the pipeline phase); the header line of its log section.
+    pub label: String,
+}
+
+impl LogTarget {
+    /// Ipopt writes to a sibling file first; it is appended to `file` once the problem is freed.
+    fn part(&self) -> Option<std::path::PathBuf> {
+        self.file.as_ref().map(|f| {
+            let mut s = f.clone().into_os_string();
+            s.push(".part");
+            std::path::PathBuf::from(s)
+        })
+    }
+
+    /// Append the finished solve's log to the target and remove the part file.
+    fn collect(&self) -> Result<(), SetupError> {
+        let (Some(file), Some(part)) = (&self.file, self.part()) else {
+            return Ok(());
+        };
+        use std::io::Write;
+        let err = |e: std::io::Error| SetupError::LogFile(format!("{}: {e}", file.display()));
+        let text = std::fs::read(&part).map_err(err)?;
+        let _ = std::fs::remove_file(&part);
+        let mut out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(file)
+            .map_err(err)?;
+        if !self.label.is_empty() {
+            writeln!(out, "===== mux-ocp: {} =====", self.label).map_err(err)?;
+        }
+        out.write_all(&text).map_err(err)?;
+        writeln!(out).map_err(err)
+    }
 }
 
 /// Solve `nlp` from `x0` with the given options. Ipopt's console output is off (print_level 0,
@@ -403,7 +438,7 @@ pub fn solve(
             return Err(SetupError::BadOption(format!("`{k}` = {v:?}")));
         }
     }
-    if let Some(f) = &log.file {
+    if let Some(f) = &log.part() {
         let p = CString::new(f.to_string_lossy().as_bytes()).unwrap_or_default();
         // SAFETY: path copied by Ipopt.
         if unsafe { sys::OpenIpoptOutputFile(owner.0, p.as_ptr() as *mut _, 5) } == 0 {
@@ -436,6 +471,9 @@ pub fn solve(
             &mut ctx as *mut Ctx as *mut c_void,
         )
     };
+    // freeing the problem closes Ipopt's log file
+    drop(owner);
+    log.collect()?;
     Ok(Solution {
         code: ReturnCode::from_code(code),
         x,

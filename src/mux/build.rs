@@ -715,6 +715,7 @@ mod tests {
                 &opts,
                 &crate::ipopt::LogTarget {
                     file: Some(log.clone()),
+                    label: String::new(),
                 },
             )
             .unwrap();

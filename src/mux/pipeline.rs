@@ -175,7 +175,11 @@ pub fn solve_phase(
             }
         }
     }
-    let sol = ipopt::solve(&mut b.nlp, &x0, &options, &opts.log).map_err(|e| RunError(e.to_string()))?;
+    let log = ipopt::LogTarget {
+        label: format!("phase {name}"),
+        ..opts.log.clone()
+    };
+    let sol = ipopt::solve(&mut b.nlp, &x0, &options, &log).map_err(|e| RunError(e.to_string()))?;
     let xp = b.nlp.to_physical(&sol.x);
     let mut traj = b.unpack(ens, &xp);
     if let Formulation::Schedule(mask) = form {

@@ -93,3 +93,43 @@ fn plot_writes_parseable_svgs_with_one_series_per_plant() {
     let svg = std::fs::read_to_string(t.path("fig/quick_uw.controls.svg")).unwrap();
     assert!(svg.matches("<polyline").count() >= 6);
 }
+
+#[test]
+fn ipopt_log_keeps_every_phase_and_replaces_an_old_file() {
+    let t = Tmp::new("ipoptlog");
+    let log = t.path("ipopt.log");
+    std::fs::write(&log, "stale text from an earlier run\n").unwrap();
+    let o = solve(
+        &scenario("quick_satellites.toml"),
+        &t.path("out"),
+        &["--quiet", "--json", "--ipopt-log", log.to_str().unwrap()],
+    );
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let solved: Vec<String> = v["phases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| !p["ipopt_status"].as_str().unwrap_or("").is_empty())
+        .map(|p| p["name"].as_str().unwrap().to_string())
+        .collect();
+    assert!(solved.len() >= 2, "{solved:?}");
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(!text.contains("stale text"));
+    // one section per Ipopt solve, in the order of the phases, each with Ipopt's own summary
+    let heads: Vec<&str> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("===== mux-ocp: phase ")?.strip_suffix(" ====="))
+        .collect();
+    assert_eq!(heads, solved);
+    assert_eq!(text.matches("Number of Iterations....").count(), solved.len());
+    assert!(!t.path("ipopt.log.part").exists());
+    // a log path that cannot be written is an input error naming the flag
+    let o = solve(
+        &scenario("quick_satellites.toml"),
+        &t.path("out"),
+        &["--quiet", "--ipopt-log", t.0.to_str().unwrap()],
+    );
+    assert_eq!(code(&o), 2);
+    assert!(stderr(&o).contains("--ipopt-log"), "{}", stderr(&o));
+}
