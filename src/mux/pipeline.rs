@@ -8,6 +8,7 @@ use crate::ipopt::{self, OptValue, ReturnCode};
 use crate::scenario::Ensemble;
 use crate::traj::Trajectory;
 use serde::Serialize;
+use std::collections::HashSet;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
@@ -357,6 +358,9 @@ pub fn schedule(
         // success, halve on failure
         let mut k_take = (ens.n / 100).max(1);
         let gap_ok = |obj: f64| lower_bound.is_some_and(|lb| (obj - lb) <= 1e-5 * obj.abs());
+        // schedules already solved: none of them beats the current one, so a proposal that
+        // leads back to one (the first-order gains can undo an accepted swap) is not re-solved
+        let mut seen: HashSet<Vec<Vec<bool>>> = HashSet::from([mask.clone()]);
         while round < 6 && !INTERRUPTED.load(Ordering::SeqCst) {
             let Some(xi) = adj.as_ref() else { break };
             let gains = switching::gains(ens, &traj, xi);
@@ -386,6 +390,13 @@ pub fn schedule(
                 }
                 m2[g.t][g.best] = true;
                 start2.u[g.best][g.t] = g.control.clone();
+            }
+            if !seen.insert(m2.clone()) {
+                if take <= 1 {
+                    break;
+                }
+                k_take = take / 2;
+                continue;
             }
             round += 1;
             let (t2, ph2, b2, sol2) = solve_phase(
