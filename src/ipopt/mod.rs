@@ -236,6 +236,17 @@ extern "C" fn cb_g(
     })
 }
 
+/// Copy a sparsity pattern (row and column per entry) into Ipopt's index arrays.
+fn write_structure(r: &[usize], cc: &[usize], irow: *mut sys::Index, jcol: *mut sys::Index, nele: sys::Index) {
+    // SAFETY: Ipopt passes arrays of nele entries when it asks for the structure.
+    let ir = unsafe { std::slice::from_raw_parts_mut(irow, nele as usize) };
+    let jc = unsafe { std::slice::from_raw_parts_mut(jcol, nele as usize) };
+    for k in 0..nele as usize {
+        ir[k] = r[k] as sys::Index;
+        jc[k] = cc[k] as sys::Index;
+    }
+}
+
 extern "C" fn cb_jac(
     n: sys::Index,
     x: *mut f64,
@@ -250,12 +261,7 @@ extern "C" fn cb_jac(
     guard(ud, |c| {
         if values.is_null() {
             let (r, cc) = c.nlp.jac_structure();
-            let ir = unsafe { std::slice::from_raw_parts_mut(irow, nele as usize) };
-            let jc = unsafe { std::slice::from_raw_parts_mut(jcol, nele as usize) };
-            for k in 0..nele as usize {
-                ir[k] = r[k] as sys::Index;
-                jc[k] = cc[k] as sys::Index;
-            }
+            write_structure(&r, &cc, irow, jcol, nele);
             true
         } else {
             let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
@@ -283,12 +289,7 @@ extern "C" fn cb_h(
     guard(ud, |c| {
         if values.is_null() {
             let (r, cc) = c.nlp.hess_structure();
-            let ir = unsafe { std::slice::from_raw_parts_mut(irow, nele as usize) };
-            let jc = unsafe { std::slice::from_raw_parts_mut(jcol, nele as usize) };
-            for k in 0..nele as usize {
-                ir[k] = r[k] as sys::Index;
-                jc[k] = cc[k] as sys::Index;
-            }
+            write_structure(&r, &cc, irow, jcol, nele);
             true
         } else {
             let x = unsafe { std::slice::from_raw_parts(x, n as usize) };

@@ -108,18 +108,41 @@ fn worse(a: f64, b: f64) -> bool {
     a > b || (a.is_nan() && !b.is_nan())
 }
 
+/// The worst value seen so far and where it occurs.
+#[derive(Default)]
+struct Worst {
+    value: f64,
+    at: Where,
+}
+
+impl Worst {
+    /// Keep `v` (at step, plant, component) if it is worse than the current worst.
+    fn offer(&mut self, v: f64, step: usize, plant: &str, component: impl FnOnce() -> String) {
+        if worse(v, self.value) {
+            self.value = v;
+            self.at = Where {
+                step,
+                plant: plant.into(),
+                component: component(),
+            };
+        }
+    }
+}
+
+/// A bound violation for the worst-value tracking: a non-finite value violates infinitely.
+fn violation(v: f64, value: f64) -> f64 {
+    if value.is_finite() { v } else { f64::INFINITY }
+}
+
 /// Run the primal checks with feasibility tolerance `tol`.
 pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
     let nn = ens.n;
-    let mut dynr = 0.0;
-    let mut dynw = Where::default();
+    let mut dynamics = Worst::default();
     let mut drift: f64 = 0.0;
     let mut ie: f64 = 0.0;
-    let mut fe = 0.0;
-    let mut fw = Where::default();
+    let mut fin = Worst::default();
     let mut cbv: f64 = 0.0;
-    let mut sbv = 0.0;
-    let mut sw = Where::default();
+    let mut states = Worst::default();
     let mut cost = 0.0;
     for (i, p) in ens.plants.iter().enumerate() {
         let md = &p.model;
@@ -133,14 +156,7 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
                 md.step(ens.h, x, &traj.u[i][t], &mut nxt);
                 for k in 0..nx {
                     let r = (traj.x[i][t + 1][k] - nxt[k]).abs();
-                    if worse(r, dynr) {
-                        dynr = r;
-                        dynw = Where {
-                            step: t,
-                            plant: p.name.clone(),
-                            component: names[k].clone(),
-                        };
-                    }
+                    dynamics.offer(r, t, &p.name, || names[k].clone());
                 }
                 // a relaxed trajectory (u = w v) is charged the perspective cost w l(v) =
                 // l(u) / w that its NLP minimizes (0 where w = 0, which forces u = 0)
@@ -166,28 +182,16 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
                 let eo = md.euclid_offset();
                 for (idx, mx) in &p.norm_bounds {
                     let n = idx.iter().map(|k| x[eo + k].powi(2)).sum::<f64>().sqrt();
-                    if n - mx > sbv || !n.is_finite() {
-                        sbv = if n.is_finite() { n - mx } else { f64::INFINITY };
-                        sw = Where {
-                            step: t,
-                            plant: p.name.clone(),
-                            component: format!(
-                                "|{}|",
-                                idx.iter().map(|k| names[eo + k].as_str()).collect::<Vec<_>>().join(",")
-                            ),
-                        };
-                    }
+                    states.offer(violation(n - mx, n), t, &p.name, || {
+                        format!(
+                            "|{}|",
+                            idx.iter().map(|k| names[eo + k].as_str()).collect::<Vec<_>>().join(",")
+                        )
+                    });
                 }
                 for k in md.euclid_offset()..nx {
                     let v = (p.xlo[k] - x[k]).max(x[k] - p.xhi[k]).max(0.0);
-                    if v > sbv || !x[k].is_finite() {
-                        sbv = if x[k].is_finite() { v } else { f64::INFINITY };
-                        sw = Where {
-                            step: t,
-                            plant: p.name.clone(),
-                            component: names[k].clone(),
-                        };
-                    }
+                    states.offer(violation(v, x[k]), t, &p.name, || names[k].clone());
                 }
             }
         }
@@ -203,26 +207,12 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
             let mut err = vec![0.0; md.group_dim()];
             md.group_error(xn, &p.xf[..eo], &mut err);
             let e = err.iter().fold(0.0f64, |a, b| a.max(b.abs()));
-            if worse(e, fe) {
-                fe = e;
-                fw = Where {
-                    step: nn,
-                    plant: p.name.clone(),
-                    component: "group (log)".into(),
-                };
-            }
+            fin.offer(e, nn, &p.name, || "group (log)".into());
         }
         for k in eo..nx {
             if !p.xf[k].is_nan() {
                 let e = (xn[k] - p.xf[k]).abs();
-                if worse(e, fe) {
-                    fe = e;
-                    fw = Where {
-                        step: nn,
-                        plant: p.name.clone(),
-                        component: names[k].clone(),
-                    };
-                }
+                fin.offer(e, nn, &p.name, || names[k].clone());
             }
         }
     }
@@ -247,17 +237,22 @@ pub fn check(ens: &Ensemble, traj: &Trajectory, tol: f64) -> Primal {
             mvs = t;
         }
     }
-    let feasible = dynr <= tol && drift <= tol.max(1e-9) && ie <= tol && fe <= tol && cbv <= tol && sbv <= tol;
+    let feasible = dynamics.value <= tol
+        && drift <= tol.max(1e-9)
+        && ie <= tol
+        && fin.value <= tol
+        && cbv <= tol
+        && states.value <= tol;
     Primal {
-        max_dynamics_residual: dynr,
-        dynamics_worst: dynw,
+        max_dynamics_residual: dynamics.value,
+        dynamics_worst: dynamics.at,
         group_drift: drift,
         initial_error: ie,
-        final_error: fe,
-        final_worst: fw,
+        final_error: fin.value,
+        final_worst: fin.at,
         control_bound_violation: cbv.max(0.0),
-        state_bound_violation: sbv,
-        state_worst: sw,
+        state_bound_violation: states.value,
+        state_worst: states.at,
         multiplex_violation: mv,
         multiplex_worst_step: mvs,
         steps_over_m: over,
