@@ -146,7 +146,7 @@ pub struct SolveArgs {
     /// CPU-time limit per Ipopt run, seconds.
     #[arg(long)]
     pub time_limit: Option<f64>,
-    /// Keep Ipopt's full output in this file.
+    /// Keep Ipopt's full output (every phase, each under a header line) in this file; replaced if it exists.
     #[arg(long)]
     pub ipopt_log: Option<PathBuf>,
     /// No progress on stderr.
