@@ -1,4 +1,5 @@
-//! Benchmark (not a test): `cargo run --release --example bench [-- --quick] [-- --methods]`
+//! Benchmark (not a test): `cargo run --release --example bench [-- --quick] [-- --methods] [-- --floor]`
+//! (`--floor`: only the floor table)
 //! (`--methods` adds the z-state NLP and the MPCC homotopy on the paper scenarios: minutes).
 //!
 //! Prints, per scenario and phase: Ipopt iterations, iterations with inertia corrections,
@@ -172,9 +173,29 @@ impl Nlp for Floor {
     }
 }
 
+/// The BLAS library the binary loads (`ldd`, symbolic links resolved): the speed of MUMPS'
+/// large frontal matrices depends on it.
+fn blas_in_use(bin: &Path) -> String {
+    let out = std::process::Command::new("ldd").arg(bin).output();
+    let text = out
+        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+        .unwrap_or_default();
+    text.lines()
+        .find(|l| l.trim_start().starts_with("libblas.so"))
+        .and_then(|l| l.split("=>").nth(1))
+        .and_then(|r| r.split_whitespace().next())
+        .map(|p| {
+            std::fs::canonicalize(p)
+                .map(|c| c.display().to_string())
+                .unwrap_or_else(|_| p.to_string())
+        })
+        .unwrap_or_else(|| "unknown (ldd found no libblas)".into())
+}
+
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let methods = std::env::args().any(|a| a == "--methods");
+    let floor_only = std::env::args().any(|a| a == "--floor");
     let bin = PathBuf::from(std::env::var("MUX_OCP_BIN").unwrap_or_else(|_| "target/release/mux-ocp".into()));
     assert!(
         bin.exists(),
@@ -209,6 +230,10 @@ fn main() {
         let p = dir.join(format!("fleet_{m}.toml"));
         std::fs::write(&p, fleet(m)).unwrap();
         cases.push((format!("fleet M={m} N=1000"), p, vec![]));
+    }
+    println!("BLAS behind MUMPS: {}\n", blas_in_use(&bin));
+    if floor_only {
+        cases.clear();
     }
     println!(
         "| scenario | phase | iterations | inertia corr. | wall [s] | ms/iter | us/iter/step | callbacks | run wall [s] | peak RSS [MiB] | status | gap |"

@@ -171,7 +171,11 @@ pub fn solve_phase(
         // shipped scenarios: vehicles 105 -> 49 schedule + improvement iterations (1.43 ->
         // 0.69 s, same schedule and cost to 6e-10), the others within +-2 iterations.
         // MPCC and zstate warm starts keep 1e-9 (not re-measured)
-        let push = if matches!(form, Formulation::Schedule(_)) { 1e-6 } else { 1e-9 };
+        let push = if matches!(form, Formulation::Schedule(_)) {
+            1e-6
+        } else {
+            1e-9
+        };
         for (k, v) in [
             ("warm_start_bound_push", push),
             ("warm_start_mult_bound_push", push),
