@@ -472,9 +472,12 @@ pub fn solve(
             &mut ctx as *mut Ctx as *mut c_void,
         )
     };
-    // freeing the problem closes Ipopt's log file
+    // freeing the problem closes Ipopt's log file; a log that cannot be kept must not cost the
+    // solution
     drop(owner);
-    log.collect()?;
+    if let Err(e) = log.collect() {
+        eprintln!("mux-ocp: warning: {e}");
+    }
     Ok(Solution {
         code: ReturnCode::from_code(code),
         x,
