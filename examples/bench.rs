@@ -71,6 +71,43 @@ fn run(bin: &Path, scen: &Path, out: &Path, extra: &[&str]) -> (i32, serde_json:
     (code, v, ru.ru_maxrss as f64 / 1024.0, t0.elapsed().as_secs_f64())
 }
 
+/// MUMPS factorizations and solves per phase, from a second, untimed run whose Ipopt log is at
+/// print level 7 (one line per MUMPS call; the log costs 6-10% of the run, so the timed run
+/// goes without it): phase name -> (factorizations, solves).
+fn count_mumps_calls(bin: &Path, scen: &Path, out: &Path) -> std::collections::HashMap<String, (usize, usize)> {
+    let log = out.join("count.ipopt.log");
+    let _ = std::process::Command::new(bin)
+        .args([
+            "solve",
+            scen.to_str().unwrap(),
+            "--out-dir",
+            out.to_str().unwrap(),
+            "--quiet",
+            "--no-verify",
+        ])
+        .arg("--ipopt-log")
+        .arg(&log)
+        .args(["--ipopt-log-level", "7"])
+        .output();
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
+    let _ = std::fs::remove_file(&log);
+    let mut counts = std::collections::HashMap::new();
+    let mut phase = String::new();
+    for line in text.lines() {
+        if let Some(name) = line
+            .strip_prefix("===== mux-ocp: phase ")
+            .and_then(|l| l.strip_suffix(" ====="))
+        {
+            phase = name.to_string();
+        } else if line.starts_with("Calling MUMPS-2") {
+            counts.entry(phase.clone()).or_insert((0, 0)).0 += 1;
+        } else if line.starts_with("Calling MUMPS-3") {
+            counts.entry(phase.clone()).or_insert((0, 0)).1 += 1;
+        }
+    }
+    counts
+}
+
 /// The floor: `b` independent double integrators x1' = x1 + h x2, x2' = x2 + h u, cost
 /// sum u^2/2, fixed ends; variables ordered by step (3 b per step).
 struct Floor {
@@ -236,20 +273,31 @@ fn main() {
         cases.clear();
     }
     println!(
-        "| scenario | phase | iterations | inertia corr. | wall [s] | ms/iter | us/iter/step | callbacks | run wall [s] | peak RSS [MiB] | status | gap |"
+        "| scenario | phase | iterations | inertia corr. | factorizations | solves | wall [s] | ms/iter | us/iter/step | callbacks | run wall [s] | peak RSS [MiB] | status | gap |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (name, p, extra) in &cases {
         let (code, v, rss, wall) = run(&bin, p, &dir.join("out"), extra);
+        // the --methods runs take minutes; they are not repeated for the counts
+        let counts = if extra.is_empty() {
+            count_mumps_calls(&bin, p, &dir.join("out"))
+        } else {
+            Default::default()
+        };
         let steps: f64 = mux_ocp::scenario::load(p).map(|e| e.n as f64).unwrap_or(f64::NAN);
         for ph in v["phases"].as_array().into_iter().flatten() {
             let it = ph["iterations"].as_f64().unwrap_or(0.0);
             let w = ph["wall_seconds"].as_f64().unwrap_or(0.0);
             let cb = ph["callback_seconds"].as_f64().unwrap_or(0.0);
             let per = if it > 0.0 { w / it } else { f64::NAN };
+            let pname = ph["name"].as_str().unwrap_or("");
+            let (fac, sol) = match counts.get(pname) {
+                Some((f, s)) => (f.to_string(), s.to_string()),
+                None if it > 0.0 => ("-".to_string(), "-".to_string()),
+                None => ("0".to_string(), "0".to_string()),
+            };
             println!(
-                "| {name} | {} | {} | {} | {:.3} | {} | {} | {} | {:.2} | {:.0} | {} (exit {code}) | {} |",
-                ph["name"].as_str().unwrap_or(""),
+                "| {name} | {pname} | {} | {} | {fac} | {sol} | {:.3} | {} | {} | {} | {:.2} | {:.0} | {} (exit {code}) | {} |",
                 it,
                 ph["regularized_iterations"],
                 w,
@@ -278,7 +326,7 @@ fn main() {
             );
         }
         println!(
-            "| {name} | verify | | | {:.3} | | | | | | {} (objective {}, multiplex_violation {}) | |",
+            "| {name} | verify | | | | | {:.3} | | | | | | {} (objective {}, multiplex_violation {}) | |",
             v["verify"]["wall_seconds"].as_f64().unwrap_or(f64::NAN),
             v["verify"]["verdict"].as_str().unwrap_or("-"),
             v["objective"]

@@ -149,6 +149,10 @@ pub struct SolveArgs {
     /// Keep Ipopt's full output (every phase, each under a header line) in this file; replaced if it exists.
     #[arg(long)]
     pub ipopt_log: Option<PathBuf>,
+    /// Detail of the --ipopt-log file: Ipopt's print level, 1-12 (7 adds one line per MUMPS
+    /// analysis, factorization and solve).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(i32).range(1..=12))]
+    pub ipopt_log_level: i32,
     /// No progress on stderr.
     #[arg(long, short)]
     pub quiet: bool,
@@ -336,6 +340,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         ipopt: ipopt_options(&ens, a.time_limit)?,
         log: crate::ipopt::LogTarget {
             file: a.ipopt_log.clone(),
+            level: a.ipopt_log_level,
             label: String::new(),
         },
         quiet: a.quiet,
@@ -713,6 +718,7 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
                 }
                 if let Some(l) = &a.ipopt_log {
                     cmd.arg("--ipopt-log").arg(format!("{}.{}", l.display(), stems[i]));
+                    cmd.arg("--ipopt-log-level").arg(a.ipopt_log_level.to_string());
                 }
                 if a.no_verify {
                     cmd.arg("--no-verify");

@@ -335,9 +335,11 @@ extern "C" fn cb_iter(
 /// Where Ipopt's own output goes.
 #[derive(Debug, Clone, Default)]
 pub struct LogTarget {
-    /// A file that receives Ipopt's full output (print level 5). Each solve's log is appended
+    /// A file that receives Ipopt's full output (at `level`). Each solve's log is appended
     /// (Ipopt itself would truncate the file at every solve), under a header naming `label`.
     pub file: Option<std::path::PathBuf>,
+    /// Ipopt's print level for that file (5 if 0).
+    pub level: i32,
     /// What this solve is (e.g. the pipeline phase); the header line of its log section.
     pub label: String,
 }
@@ -442,7 +444,9 @@ pub fn solve(
     if let Some(f) = &log.part() {
         let p = CString::new(f.to_string_lossy().as_bytes()).unwrap_or_default();
         // SAFETY: path copied by Ipopt.
-        if unsafe { sys::OpenIpoptOutputFile(owner.0, p.as_ptr() as *mut _, 5) } == 0 {
+        if unsafe { sys::OpenIpoptOutputFile(owner.0, p.as_ptr() as *mut _, if log.level > 0 { log.level } else { 5 }) }
+            == 0
+        {
             return Err(SetupError::LogFile(f.display().to_string()));
         }
     }

@@ -715,7 +715,7 @@ mod tests {
                 &opts,
                 &crate::ipopt::LogTarget {
                     file: Some(log.clone()),
-                    label: String::new(),
+                    ..Default::default()
                 },
             )
             .unwrap();
