@@ -124,6 +124,39 @@ fn ipopt_log_keeps_every_phase_and_replaces_an_old_file() {
     assert_eq!(heads, solved);
     assert_eq!(text.matches("Number of Iterations....").count(), solved.len());
     assert!(!t.path("ipopt.log.part").exists());
+    // at level 7 every MUMPS factorization has its line: at least one per iteration
+    let o = solve(
+        &scenario("quick_satellites.toml"),
+        &t.path("out"),
+        &[
+            "--quiet",
+            "--json",
+            "--ipopt-log",
+            log.to_str().unwrap(),
+            "--ipopt-log-level",
+            "7",
+        ],
+    );
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let iterations: u64 = v["phases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["iterations"].as_u64().unwrap())
+        .sum();
+    let text = std::fs::read_to_string(&log).unwrap();
+    let factorizations = text.lines().filter(|l| l.starts_with("Calling MUMPS-2")).count() as u64;
+    assert!(
+        factorizations >= iterations && iterations > 0,
+        "{factorizations} factorizations, {iterations} iterations"
+    );
+    let o = solve(
+        &scenario("quick_satellites.toml"),
+        &t.path("out"),
+        &["--ipopt-log-level", "13"],
+    );
+    assert_eq!(code(&o), 2);
     // a log path that cannot be written is an input error naming the flag
     let o = solve(
         &scenario("quick_satellites.toml"),
