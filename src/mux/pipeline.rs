@@ -170,7 +170,8 @@ pub fn solve_phase(
         // first steps are cut to ~1e-5 by the fraction-to-boundary rule. Measured on the
         // shipped scenarios: vehicles 105 -> 49 schedule + improvement iterations (1.43 ->
         // 0.69 s, same schedule and cost to 6e-10), the others within +-2 iterations.
-        // MPCC and zstate warm starts keep 1e-9 (not re-measured)
+        // MPCC and zstate warm starts keep 1e-9 (MPCC with 1e-6: the vehicles' homotopy ends in
+        // a restoration failure at eps 1e-7, where 1e-9 solves every stage)
         let push = if matches!(form, Formulation::Schedule(_)) {
             1e-6
         } else {
