@@ -105,7 +105,7 @@ fn ipopt_log_keeps_every_phase_and_replaces_an_old_file() {
         &["--quiet", "--json", "--ipopt-log", log.to_str().unwrap()],
     );
     assert_eq!(code(&o), 0, "{}", stderr(&o));
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let v = json(&o);
     let solved: Vec<String> = v["phases"]
         .as_array()
         .unwrap()
@@ -138,7 +138,7 @@ fn ipopt_log_keeps_every_phase_and_replaces_an_old_file() {
         ],
     );
     assert_eq!(code(&o), 0, "{}", stderr(&o));
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let v = json(&o);
     let iterations: u64 = v["phases"]
         .as_array()
         .unwrap()
