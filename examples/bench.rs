@@ -33,20 +33,20 @@ fn fleet(m: usize) -> String {
     s
 }
 
+/// `mux-ocp solve SCEN --out-dir OUT`, to add options to.
+fn solve_command(bin: &Path, scen: &Path, out: &Path) -> std::process::Command {
+    let mut c = std::process::Command::new(bin);
+    c.arg("solve").arg(scen).arg("--out-dir").arg(out);
+    c
+}
+
 /// Run `mux-ocp solve` and return (exit code, JSON, peak RSS in MiB, wall seconds).
 /// The child is reaped with wait4 (which also gives its peak RSS).
 #[allow(clippy::zombie_processes)]
 fn run(bin: &Path, scen: &Path, out: &Path, extra: &[&str]) -> (i32, serde_json::Value, f64, f64) {
     let t0 = Instant::now();
-    let child = std::process::Command::new(bin)
-        .args([
-            "solve",
-            scen.to_str().unwrap(),
-            "--out-dir",
-            out.to_str().unwrap(),
-            "--json",
-            "--quiet",
-        ])
+    let child = solve_command(bin, scen, out)
+        .args(["--json", "--quiet"])
         .args(extra)
         .stdout(std::process::Stdio::piped())
         .spawn()
@@ -76,15 +76,8 @@ fn run(bin: &Path, scen: &Path, out: &Path, extra: &[&str]) -> (i32, serde_json:
 /// goes without it): phase name -> (factorizations, solves).
 fn count_mumps_calls(bin: &Path, scen: &Path, out: &Path) -> std::collections::HashMap<String, (usize, usize)> {
     let log = out.join("count.ipopt.log");
-    let _ = std::process::Command::new(bin)
-        .args([
-            "solve",
-            scen.to_str().unwrap(),
-            "--out-dir",
-            out.to_str().unwrap(),
-            "--quiet",
-            "--no-verify",
-        ])
+    let _ = solve_command(bin, scen, out)
+        .args(["--quiet", "--no-verify"])
         .arg("--ipopt-log")
         .arg(&log)
         .args(["--ipopt-log-level", "7"])
@@ -94,10 +87,7 @@ fn count_mumps_calls(bin: &Path, scen: &Path, out: &Path) -> std::collections::H
     let mut counts = std::collections::HashMap::new();
     let mut phase = String::new();
     for line in text.lines() {
-        if let Some(name) = line
-            .strip_prefix("===== mux-ocp: phase ")
-            .and_then(|l| l.strip_suffix(" ====="))
-        {
+        if let Some(name) = ipopt::log_section(line).and_then(|l| l.strip_prefix("phase ")) {
             phase = name.to_string();
         } else if line.starts_with("Calling MUMPS-2") {
             counts.entry(phase.clone()).or_insert((0, 0)).0 += 1;

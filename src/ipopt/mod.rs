@@ -344,6 +344,14 @@ pub struct LogTarget {
     pub label: String,
 }
 
+/// A log section's header line is `{LOG_SECTION.0}{label}{LOG_SECTION.1}`.
+const LOG_SECTION: (&str, &str) = ("===== mux-ocp: ", " =====");
+
+/// The label of a log section's header line (e.g. `phase relax`), or None for any other line.
+pub fn log_section(line: &str) -> Option<&str> {
+    line.strip_prefix(LOG_SECTION.0)?.strip_suffix(LOG_SECTION.1)
+}
+
 impl LogTarget {
     /// Ipopt writes to a sibling file first; it is appended to `file` once the problem is freed.
     fn part(&self) -> Option<std::path::PathBuf> {
@@ -369,7 +377,7 @@ impl LogTarget {
             .open(file)
             .map_err(err)?;
         if !self.label.is_empty() {
-            writeln!(out, "===== mux-ocp: {} =====", self.label).map_err(err)?;
+            writeln!(out, "{}{}{}", LOG_SECTION.0, self.label, LOG_SECTION.1).map_err(err)?;
         }
         out.write_all(&text).map_err(err)?;
         writeln!(out).map_err(err)

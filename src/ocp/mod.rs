@@ -660,19 +660,16 @@ impl ipopt::Nlp for ElementNlp {
         // Columns of variables that enter linearly are constant (a dynamics row
         // x_{t+1,r} - f_r in x_{t+1}, controls through a constant input matrix, sums):
         // evaluated once, copied afterwards; only the nonlinear columns get dual passes.
-        if self.jac_const.is_none() {
+        let c = self.jac_const.take().unwrap_or_else(|| {
             let mut c = vec![0.0; v.len()];
             self.jac_columns(x, &mut c, false);
-            if c.iter().all(|a| a.is_finite()) {
-                self.jac_const = Some(c);
-            } else {
-                v.iter_mut().for_each(|a| *a = 0.0);
-                self.jac_columns(x, v, false);
-                self.jac_columns(x, v, true);
-                return;
-            }
+            c
+        });
+        v.copy_from_slice(&c);
+        // kept for the next evaluations only when finite (a NaN start is evaluated again)
+        if c.iter().all(|a| a.is_finite()) {
+            self.jac_const = Some(c);
         }
-        v.copy_from_slice(self.jac_const.as_deref().unwrap_or_default());
         self.jac_columns(x, v, true);
     }
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {

@@ -141,8 +141,6 @@ pub const MODEL_DOCS: [ModelDoc; 4] = [
     },
 ];
 
-/// (a, b) = (sqrt(1 - (h w)^2), h w): the entries of F(w).
-#[inline]
 /// F entries (a, b) = (sqrt(1 - b^2), beta pi) and da/dpi, d2a/dpi2, with beta = h / J.
 fn f_derivs(beta: f64, pi: f64) -> (f64, f64, f64, f64) {
     let b = beta * pi;
@@ -150,6 +148,8 @@ fn f_derivs(beta: f64, pi: f64) -> (f64, f64, f64, f64) {
     (a, b, -b * beta / a, -beta * beta / (a * a * a))
 }
 
+/// (a, b) = (sqrt(1 - (h w)^2), h w): the entries of F(w).
+#[inline]
 fn f_entries<T: Scalar>(h: f64, w: T) -> (T, T) {
     let b = w * h;
     ((T::one() - b * b).sqrt(), b)
