@@ -391,13 +391,10 @@ pub fn schedule(
             let mut m2 = mask.clone();
             let mut start2 = traj.clone();
             for g in &cand[..take] {
-                let act = traj.active(g.t);
-                if act.len() >= ens.m {
-                    // swap out the weakest active plant (m = 1: the only one)
-                    if let Some(&w) = act.first() {
-                        m2[g.t][w] = false;
-                        start2.u[w][g.t].iter_mut().for_each(|v| *v = 0.0);
-                    }
+                // the driven plant the gain was computed against (the weakest; m = 1: the only one)
+                if let Some(w) = g.replaces {
+                    m2[g.t][w] = false;
+                    start2.u[w][g.t].iter_mut().for_each(|v| *v = 0.0);
                 }
                 m2[g.t][g.best] = true;
                 start2.u[g.best][g.t] = g.control.clone();

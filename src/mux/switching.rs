@@ -18,6 +18,9 @@ pub struct SwitchGain {
     pub gain: f64,
     /// Plant to drive instead.
     pub best: usize,
+    /// The driven plant it replaces (the weakest one when m are driven), or None when fewer
+    /// than m plants are driven at that step.
+    pub replaces: Option<usize>,
     /// Control that maximises the Hamiltonian for `best`.
     pub control: Vec<f64>,
 }
@@ -69,20 +72,17 @@ pub fn gains(ens: &Ensemble, traj: &Trajectory, xi: &[Vec<Vec<f64>>]) -> Vec<Swi
                 })
                 .collect();
             // with m plants already driven, one of them (the weakest) is swapped out
-            let base = if act.len() < ens.m {
-                0.0
+            let replaces = if act.len() < ens.m {
+                None
             } else {
-                act.iter()
-                    .copied()
-                    .min_by(|a, b| {
-                        values[*a]
-                            .0
-                            .partial_cmp(&values[*b].0)
-                            .unwrap_or(std::cmp::Ordering::Equal)
-                    })
-                    .map(|w| values[w].2)
-                    .unwrap_or(0.0)
+                act.iter().copied().min_by(|a, b| {
+                    values[*a]
+                        .0
+                        .partial_cmp(&values[*b].0)
+                        .unwrap_or(std::cmp::Ordering::Equal)
+                })
             };
+            let base = replaces.map(|w| values[w].2).unwrap_or(0.0);
             let mut best = (f64::NEG_INFINITY, 0, vec![]);
             for (j, (gv, v, _)) in values.iter().enumerate() {
                 if !act.contains(&j) && gv - base > best.0 {
@@ -93,6 +93,7 @@ pub fn gains(ens: &Ensemble, traj: &Trajectory, xi: &[Vec<Vec<f64>>]) -> Vec<Swi
                 t,
                 gain: if best.0.is_finite() { best.0 } else { 0.0 },
                 best: best.1,
+                replaces,
                 control: best.2,
             }
         })
