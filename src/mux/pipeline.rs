@@ -141,31 +141,29 @@ pub fn solve_phase(
         !INTERRUPTED.load(Ordering::SeqCst)
     }));
     let mut options = opts.ipopt.clone();
-    if *form == Formulation::Relax && !options.iter().any(|(k, _)| k == "acceptable_iter") {
+    // our per-formulation defaults; an option the user set in [solver.ipopt] wins
+    let mut default = |k: &str, v: OptValue| {
+        if !options.iter().any(|(kk, _)| kk == k) {
+            options.push((k.into(), v));
+        }
+    };
+    if *form == Formulation::Relax {
         // the relaxation is degenerate where w -> 0 (v undetermined) and Ipopt tends to stop at
         // its "acceptable" level; a bound needs a converged solve, so that exit is disabled
-        options.push(("acceptable_iter".into(), OptValue::Int(0)));
+        default("acceptable_iter", OptValue::Int(0));
     }
-    if matches!(form, Formulation::Relax | Formulation::Schedule(_))
-        && !options.iter().any(|(k, _)| k == "min_refinement_steps")
-    {
+    if matches!(form, Formulation::Relax | Formulation::Schedule(_)) {
         // the well-posed formulations need no forced iterative-refinement step (Ipopt still
         // refines when a residual is too large): callgrind, 12.6% fewer instructions on the
         // paper satellites, 7% on the vehicles, the same iterations and objectives on every
         // shipped scenario and benchmark case. Not for zstate/mpcc: their degenerate systems
         // need it (MPCC on 2 of 3 satellites, 20 s maneuver: 3617 iterations and 111 s without
         // it, 616 and 6 s with it)
-        options.push(("min_refinement_steps".into(), OptValue::Int(0)));
+        default("min_refinement_steps", OptValue::Int(0));
     }
     if warm {
-        for (k, v) in [
-            ("mu_init", OptValue::Num(1e-6)),
-            ("warm_start_init_point", OptValue::Str("yes".into())),
-        ] {
-            if !options.iter().any(|(kk, _)| kk == k) {
-                options.push((k.into(), v));
-            }
-        }
+        default("mu_init", OptValue::Num(1e-6));
+        default("warm_start_init_point", OptValue::Str("yes".into()));
         // fixed-schedule solves start 1e-6 inside their bounds, primal and dual: from 1e-9 the
         // first steps are cut to ~1e-5 by the fraction-to-boundary rule. Measured on the
         // shipped scenarios: vehicles 105 -> 49 schedule + improvement iterations (1.43 ->
@@ -177,15 +175,9 @@ pub fn solve_phase(
         } else {
             1e-9
         };
-        for (k, v) in [
-            ("warm_start_bound_push", push),
-            ("warm_start_mult_bound_push", push),
-            ("bound_push", 1e-9),
-        ] {
-            if !options.iter().any(|(kk, _)| kk == k) {
-                options.push((k.into(), OptValue::Num(v)));
-            }
-        }
+        default("warm_start_bound_push", OptValue::Num(push));
+        default("warm_start_mult_bound_push", OptValue::Num(push));
+        default("bound_push", OptValue::Num(1e-9));
     }
     let log = ipopt::LogTarget {
         label: format!("phase {name}"),
