@@ -104,8 +104,30 @@ fn time_chart<'a, 'b: 'a>(
     Ok(ch)
 }
 
+/// One line per plant `plants[j]`, series `ys[j]` over the times `tt`, in the plant's colour.
+fn plant_lines<'a, 'b: 'a>(
+    ch: &mut Chart2d<'a, 'b>,
+    ens: &Ensemble,
+    plants: &[usize],
+    tt: &[f64],
+    ys: &[Vec<f64>],
+) -> PlotResult<()> {
+    for (j, &i) in plants.iter().enumerate() {
+        line(
+            ch,
+            tt.iter().copied().zip(ys[j].iter().copied()),
+            color(i * 7),
+            2,
+            ens.plants[i].name.clone(),
+        )?;
+    }
+    Ok(())
+}
+
 /// The legend box every figure uses.
-fn legend<'a, 'b: 'a>(ch: &mut Chart2d<'a, 'b>) -> PlotResult<()> {
+fn legend<'a, 'b: 'a, CT: plotters::coord::CoordTranslate>(
+    ch: &mut ChartContext<'a, SVGBackend<'b>, CT>,
+) -> PlotResult<()> {
     ch.configure_series_labels()
         .border_style(BLACK)
         .background_style(WHITE.mix(0.8))
@@ -357,16 +379,7 @@ pub fn group(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .collect();
             let (lo, hi) = range(angles.iter().flatten().copied());
             let mut ch = time_chart(&panels[k], "attitude angle", "angle [deg]", tmax, (lo, hi))?;
-            for (j, &i) in planar.iter().enumerate() {
-                let c = color(i * 7);
-                line(
-                    &mut ch,
-                    (0..=n).map(|t| (tt[t], angles[j][t])),
-                    c,
-                    2,
-                    ens.plants[i].name.clone(),
-                )?;
-            }
+            plant_lines(&mut ch, ens, &planar, &tt, &angles)?;
             legend(&mut ch)?;
             k += 1;
         }
@@ -398,11 +411,7 @@ pub fn group(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 .label(format!("{} (y axis: pi [N m s])", ens.plants[i].name))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
             }
-            ch.configure_series_labels()
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .draw()
-                .map_err(err)?;
+            legend(&mut ch)?;
             k += 1;
         }
         if !se2.is_empty() {
@@ -462,16 +471,7 @@ pub fn group(ens: &Ensemble, traj: &Trajectory) -> PlotResult<String> {
                 tmax,
                 (lo, hi),
             )?;
-            for (j, &i) in so3.iter().enumerate() {
-                let c = color(i * 7);
-                line(
-                    &mut ch,
-                    (0..=n).map(|t| (tt[t], errs[j][t])),
-                    c,
-                    2,
-                    ens.plants[i].name.clone(),
-                )?;
-            }
+            plant_lines(&mut ch, ens, &so3, &tt, &errs)?;
             legend(&mut ch)?;
         }
         root.present().map_err(err)?;
