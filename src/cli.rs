@@ -344,6 +344,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             label: String::new(),
         },
         quiet: a.quiet,
+        relax_hessian: ens.solver.relax_hessian.unwrap_or_default(),
     };
     let warm = match &a.warm_start {
         Some(p) => Some(csvio::read(p, &ens)?.0),

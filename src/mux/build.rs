@@ -687,6 +687,64 @@ mod tests {
     }
 
     #[test]
+    fn convexified_relaxation_hessian_drops_exactly_the_w_v_curvature() {
+        use crate::ipopt::{IterInfo, Nlp};
+        for s in ["quick_satellites.toml", "quick_uw.toml", "two_rigid_bodies.toml"] {
+            let mut ens = scen(s);
+            ens.n = 6;
+            let mut b = build(&ens, &Formulation::Relax);
+            let x = point(&ens, &b);
+            let lam: Vec<f64> = (0..b.nlp.m()).map(|r| (r as f64 * 1.3).sin()).collect();
+            let (hr, hc) = b.nlp.hess_structure();
+            let mut exact = vec![0.0; hr.len()];
+            b.nlp.hess_values(&x, 0.7, &lam, &mut exact);
+            // the switch: armed, it fires at the first iteration with an inertia correction
+            b.nlp.convexify_on_inertia = true;
+            let mut info = IterInfo {
+                alg_mod: 0,
+                iter: 3,
+                obj: 0.0,
+                inf_pr: 0.0,
+                inf_du: 0.0,
+                mu: 0.1,
+                regularization: 0.0,
+            };
+            b.nlp.intermediate(&info);
+            assert_eq!(b.nlp.convexified_at, None, "{s}");
+            info.regularization = 1e-4;
+            info.iter = 4;
+            b.nlp.intermediate(&info);
+            assert_eq!(b.nlp.convexified_at, Some(4), "{s}");
+            let mut conv = vec![0.0; hr.len()];
+            b.nlp.hess_values(&x, 0.7, &lam, &mut conv);
+            // the (v_k, w) entries of every plant and step are zero, every other entry unchanged
+            let mut wv = std::collections::HashSet::new();
+            for (i, p) in ens.plants.iter().enumerate() {
+                for t in 0..ens.n {
+                    let w = b.ci[i][t] + p.model.nu();
+                    for k in 0..p.model.nu() {
+                        wv.insert((w, b.ci[i][t] + k));
+                    }
+                }
+            }
+            let mut dropped = 0;
+            for k in 0..hr.len() {
+                if wv.contains(&(hr[k], hc[k])) {
+                    assert_eq!(conv[k], 0.0, "{s}: ({}, {})", hr[k], hc[k]);
+                    dropped += (exact[k] != 0.0) as usize;
+                } else {
+                    assert_eq!(conv[k], exact[k], "{s}: ({}, {})", hr[k], hc[k]);
+                }
+            }
+            assert!(
+                dropped >= wv.len() / 2,
+                "{s}: only {dropped} of {} w v entries were nonzero",
+                wv.len()
+            );
+        }
+    }
+
+    #[test]
     fn ipopt_derivative_checker_passes() {
         let mut ens = scen("quick_uw.toml");
         ens.n = 8;

@@ -93,6 +93,9 @@ pub struct Phase {
     pub variables: usize,
     /// Constraints.
     pub constraints: usize,
+    /// Relaxation: the iteration after which its Hessian dropped the w v curvature (after
+    /// Ipopt's first inertia correction), if it did.
+    pub hessian_convexified_at: Option<usize>,
 }
 
 /// Options for every Ipopt run.
@@ -104,6 +107,8 @@ pub struct RunOptions {
     pub log: ipopt::LogTarget,
     /// No progress on stderr.
     pub quiet: bool,
+    /// Hessian of the relaxation.
+    pub relax_hessian: crate::scenario::RelaxHessian,
 }
 
 /// Error that stops a run before a result exists.
@@ -122,6 +127,8 @@ pub fn solve_phase(
     let t0 = Instant::now();
     let mut b = build(ens, form);
     let x0 = b.nlp.to_scaled(&b.pack(ens, start));
+    b.nlp.convexify_on_inertia =
+        *form == Formulation::Relax && opts.relax_hessian == crate::scenario::RelaxHessian::Auto;
     let quiet = opts.quiet;
     let pname = name.to_string();
     let mut last = Instant::now() - std::time::Duration::from_secs(1);
@@ -207,6 +214,7 @@ pub fn solve_phase(
         callback_seconds: sol.callback_seconds,
         variables: b.nlp.scale.len(),
         constraints: b.nlp.gl.len(),
+        hessian_convexified_at: b.nlp.convexified_at,
     };
     if !opts.quiet {
         eprintln!(
@@ -477,6 +485,7 @@ pub fn pipeline(
         callback_seconds: 0.0,
         variables: 0,
         constraints: 0,
+        hessian_convexified_at: None,
     });
     // start the schedule solve from the relaxed trajectory with inactive controls zeroed
     let mut start2 = relaxed.clone();

@@ -129,6 +129,8 @@ pub struct Element {
     jac_slot: Vec<usize>,
     /// Hessian value slot per pair in `hpairs`.
     hess_slot: Vec<usize>,
+    /// Per pair in `hpairs`: the product w v of the relaxation (see [`Kind::is_wv_pair`]).
+    wv_pair: Vec<bool>,
 }
 
 /// The z map of the paper (eq. constraintEq, m-of-M form of the remark) on scaled controls.
@@ -307,6 +309,34 @@ impl Kind {
     }
 }
 
+impl Kind {
+    /// Is (a, b) a pair (v_k, w) of a relaxed control block? Its second derivative is the
+    /// bilinear curvature of u = w v (in the dynamics, weighted by the multipliers) and of the
+    /// cost w l(v): nonzero off the solution, it makes the Hessian indefinite wherever w is
+    /// not at a bound, and it vanishes at a KKT point with 0 < w (there l'(v) + B^T lambda = 0).
+    fn is_wv_pair(&self, models: &[Model], a: usize, b: usize) -> bool {
+        let (v0, wl) = match self {
+            Kind::Dynamics {
+                plant,
+                ctrl: CtrlMap::Relaxed,
+            } => (models[*plant].nx(), models[*plant].nx() + models[*plant].nu()),
+            Kind::Cost {
+                weights,
+                ctrl: CtrlMap::Relaxed,
+            } => (0, weights.len()),
+            _ => return false,
+        };
+        let other = if a == wl {
+            b
+        } else if b == wl {
+            a
+        } else {
+            return false;
+        };
+        (v0..wl).contains(&other)
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum PairKind {
     Absent,
@@ -346,6 +376,12 @@ pub struct ElementNlp {
     pub closed_form: bool,
     /// Called once per iteration with Ipopt's info; return false to stop.
     pub on_iter: Option<Box<dyn FnMut(&ipopt::IterInfo) -> bool>>,
+    /// Drop the w v curvature from the Hessian once Ipopt has had to correct the inertia of
+    /// its KKT matrix (see [`Kind::is_wv_pair`]). The gradients stay exact, so the solution is
+    /// still a KKT point to Ipopt's tolerance; only the Newton steps change.
+    pub convexify_on_inertia: bool,
+    /// Iteration after which the w v curvature was dropped, if it was.
+    pub convexified_at: Option<usize>,
 }
 
 /// Builder for [`ElementNlp`].
@@ -426,6 +462,7 @@ impl Builder {
             }
             let mut hess_slot = vec![];
             let mut hpairs = vec![];
+            let mut wv_pair = vec![];
             for (ia, &a) in hvars.iter().enumerate() {
                 for &b in &hvars[ia..] {
                     let pk = kind.pair_kind(&self.models, a, b);
@@ -443,6 +480,7 @@ impl Builder {
                     if pk == PairKind::Eval {
                         hpairs.push((a, b));
                         hess_slot.push(slot);
+                        wv_pair.push(kind.is_wv_pair(&self.models, a, b));
                     }
                 }
             }
@@ -456,6 +494,7 @@ impl Builder {
                 hpairs,
                 jac_slot,
                 hess_slot,
+                wv_pair,
             });
         }
         ElementNlp {
@@ -475,6 +514,8 @@ impl Builder {
             jac_const: None,
             closed_form: true,
             on_iter: None,
+            convexify_on_inertia: false,
+            convexified_at: None,
         }
     }
 }
@@ -706,7 +747,11 @@ impl ipopt::Nlp for ElementNlp {
                     yd[j] = HyperDual64::from_re(y[j]);
                 }
             }
+            let convex = self.convexified_at.is_some();
             for (slot, &(a, b)) in e.hpairs.iter().enumerate() {
+                if convex && e.wv_pair[slot] {
+                    continue;
+                }
                 if a < nxc && b < nxc {
                     // closed form: d2 (x_{t+1} - f) = -d2 f
                     v[e.hess_slot[slot]] -= hx[a * nxc + b] * self.scale[e.vars[a]] * self.scale[e.vars[b]];
@@ -727,6 +772,9 @@ impl ipopt::Nlp for ElementNlp {
         }
     }
     fn intermediate(&mut self, info: &ipopt::IterInfo) -> bool {
+        if self.convexify_on_inertia && self.convexified_at.is_none() && info.regularization > 0.0 {
+            self.convexified_at = Some(info.iter.max(0) as usize);
+        }
         match self.on_iter.as_mut() {
             Some(f) => f(info),
             None => true,

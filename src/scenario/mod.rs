@@ -141,9 +141,22 @@ pub struct SolverSpec {
     pub tol: Option<f64>,
     /// Wall/CPU time limit in seconds for each Ipopt run.
     pub time_limit: Option<f64>,
+    /// Hessian of the relaxation: `auto` (default) or `exact`.
+    pub relax_hessian: Option<RelaxHessian>,
     /// Raw Ipopt options (string, integer or float values).
     #[serde(default)]
     pub ipopt: BTreeMap<String, toml::Value>,
+}
+
+/// `[solver] relax_hessian`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum RelaxHessian {
+    /// Exact until Ipopt's first inertia correction, then without the w v curvature.
+    #[default]
+    Auto,
+    /// Exact throughout.
+    Exact,
 }
 
 /// The whole scenario file.

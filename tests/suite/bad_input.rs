@@ -41,6 +41,11 @@ fn scenario_corpus() {
             vec!["steps"],
         ),
         (
+            "relax_hessian",
+            format!("{b}\n[solver]\nrelax_hessian = \"newton\"\n"),
+            vec!["relax_hessian", "line", "`auto` or `exact`"],
+        ),
+        (
             "zero_step",
             b.replace("step = 0.1", "step = 0.0"),
             vec!["horizon.step", "> 0"],

@@ -219,3 +219,49 @@ fn relax_method_reports_the_perspective_cost_it_minimized() {
     let cost = json(&v)["primal"]["cost"].as_f64().unwrap();
     assert!((cost - lb).abs() <= 1e-9 * lb, "verify cost {cost} vs bound {lb}");
 }
+
+#[test]
+fn relaxation_drops_the_w_v_curvature_after_an_inertia_correction() {
+    // the 3-satellite template: its relaxation is degenerate where all torques pass through
+    // zero; with the exact Hessian Ipopt corrects the inertia at most iterations and crawls
+    // (80 iterations measured), without the w v curvature it converges in about half
+    let t = Tmp::new("convexify");
+    let base = t.path("three.toml");
+    let o = run(&["init", "satellite", "--plants", "3", "-o", base.to_str().unwrap()]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let text = std::fs::read_to_string(&base).unwrap();
+    let mut relax = vec![];
+    for mode in ["exact", "auto"] {
+        let p = t.path(&format!("three_{mode}.toml"));
+        std::fs::write(
+            &p,
+            text.replace("[solver]", &format!("[solver]\nrelax_hessian = \"{mode}\"")),
+        )
+        .unwrap();
+        let o = solve(
+            &p,
+            &t.path(mode),
+            &["--json", "--quiet", "--no-verify", "--method", "relax"],
+        );
+        // exit 1: a relaxed solution is not multiplexed
+        assert_eq!(code(&o), 1, "{mode}: {}", stderr(&o));
+        let j = json(&o);
+        let ph = j["phases"][0].clone();
+        assert_eq!(ph["status"], "solved", "{mode}");
+        relax.push(ph);
+    }
+    let (exact, auto) = (&relax[0], &relax[1]);
+    assert!(exact["hessian_convexified_at"].is_null());
+    assert!(auto["hessian_convexified_at"].as_u64().is_some(), "{auto}");
+    let (ie, ia) = (
+        exact["iterations"].as_u64().unwrap(),
+        auto["iterations"].as_u64().unwrap(),
+    );
+    assert!(ia * 3 <= ie * 2, "auto {ia} iterations vs exact {ie}");
+    // the same relaxed optimum, to the solver's tolerance
+    let (oe, oa) = (
+        exact["objective"].as_f64().unwrap(),
+        auto["objective"].as_f64().unwrap(),
+    );
+    assert!((oe - oa).abs() <= 1e-6 * oe, "objectives {oe} vs {oa}");
+}
