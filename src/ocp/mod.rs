@@ -307,9 +307,7 @@ impl Kind {
             _ => PairKind::Eval,
         }
     }
-}
 
-impl Kind {
     /// Is (a, b) a pair (v_k, w) of a relaxed control block? Its second derivative is the
     /// bilinear curvature of u = w v (in the dynamics, weighted by the multipliers) and of the
     /// cost w l(v): nonzero off the solution, it makes the Hessian indefinite wherever w is
