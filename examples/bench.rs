@@ -1,5 +1,6 @@
-//! Benchmark (not a test): `cargo run --release --example bench [-- --quick] [-- --methods] [-- --floor]`
-//! (`--floor`: only the floor table)
+//! Benchmark (not a test): `cargo run --release --example bench [-- --quick] [-- --methods] [-- --floor] [-- --templates]`
+//! (`--floor`: only the floor table; `--templates`: only the relaxation Hessian A/B on the
+//! templates with degenerate weights)
 //! (`--methods` adds the z-state NLP and the MPCC homotopy on the paper scenarios: minutes).
 //!
 //! Prints, per scenario and phase: Ipopt iterations, iterations with inertia corrections,
@@ -219,10 +220,72 @@ fn blas_in_use(bin: &Path) -> String {
         .unwrap_or_else(|| "unknown (ldd found no libblas)".into())
 }
 
+/// The relaxation Hessian, exact against auto, on the templates whose weights are degenerate
+/// (`mux-ocp init MODEL --plants M`, `relax_hessian` set in `[solver]`), whole pipeline runs.
+fn templates(bin: &Path, dir: &Path) {
+    println!(
+        "| template | relax_hessian | relaxation iterations | inertia corr. | convexified at | relaxation [s] | run wall [s] | objective | gap | verify |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    for (model, m) in [
+        ("satellite", 3),
+        ("satellite", 4),
+        ("uw_vehicle", 4),
+        ("rigid_body", 3),
+        ("linear", 4),
+    ] {
+        let base = dir.join(format!("{model}_{m}.toml"));
+        let _ = std::fs::remove_file(&base);
+        let o = std::process::Command::new(bin)
+            .args(["init", model, "--plants", &m.to_string(), "-o"])
+            .arg(&base)
+            .output()
+            .expect("run mux-ocp init");
+        assert!(
+            o.status.success(),
+            "init {model}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let text = std::fs::read_to_string(&base).unwrap();
+        assert!(text.contains("[solver]"), "template {model} has no [solver] table");
+        for mode in ["exact", "auto"] {
+            let p = dir.join(format!("{model}_{m}_{mode}.toml"));
+            std::fs::write(
+                &p,
+                text.replacen("[solver]", &format!("[solver]\nrelax_hessian = \"{mode}\""), 1),
+            )
+            .unwrap();
+            let (_, v, _, wall) = run(bin, &p, &dir.join("out"), &[]);
+            let relax = v["phases"]
+                .as_array()
+                .and_then(|a| a.iter().find(|ph| ph["name"] == "relax"))
+                .cloned()
+                .unwrap_or_default();
+            println!(
+                "| {model}, {m} plants | {mode} | {} | {} | {} | {:.2} | {wall:.2} | {} | {} | {} |",
+                relax["iterations"],
+                relax["regularized_iterations"],
+                relax["hessian_convexified_at"],
+                relax["wall_seconds"].as_f64().unwrap_or(f64::NAN),
+                v["objective"]
+                    .as_f64()
+                    .map(|g| format!("{g:.6e}"))
+                    .unwrap_or_else(|| "-".into()),
+                v["gap"]
+                    .as_f64()
+                    .map(|g| format!("{g:.1e}"))
+                    .unwrap_or_else(|| "-".into()),
+                v["verify"]["verdict"].as_str().unwrap_or("-"),
+            );
+        }
+    }
+}
+
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let methods = std::env::args().any(|a| a == "--methods");
     let floor_only = std::env::args().any(|a| a == "--floor");
+    let templates_only = std::env::args().any(|a| a == "--templates");
     let bin = PathBuf::from(std::env::var("MUX_OCP_BIN").unwrap_or_else(|_| "target/release/mux-ocp".into()));
     assert!(
         bin.exists(),
@@ -259,6 +322,11 @@ fn main() {
         cases.push((format!("fleet M={m} N=1000"), p, vec![]));
     }
     println!("BLAS behind MUMPS: {}\n", blas_in_use(&bin));
+    if templates_only {
+        templates(&bin, &dir);
+        let _ = std::fs::remove_dir_all(&dir);
+        return;
+    }
     if floor_only {
         cases.clear();
     }
