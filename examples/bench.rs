@@ -34,6 +34,13 @@ fn fleet(m: usize) -> String {
     s
 }
 
+/// A JSON number in scientific notation with `digits` decimals, or "-".
+fn sci(v: &serde_json::Value, digits: usize) -> String {
+    v.as_f64()
+        .map(|g| format!("{g:.digits$e}"))
+        .unwrap_or_else(|| "-".into())
+}
+
 /// `mux-ocp solve SCEN --out-dir OUT`, to add options to.
 fn solve_command(bin: &Path, scen: &Path, out: &Path) -> std::process::Command {
     let mut c = std::process::Command::new(bin);
@@ -267,14 +274,8 @@ fn templates(bin: &Path, dir: &Path) {
                 relax["regularized_iterations"],
                 relax["hessian_convexified_at"],
                 relax["wall_seconds"].as_f64().unwrap_or(f64::NAN),
-                v["objective"]
-                    .as_f64()
-                    .map(|g| format!("{g:.6e}"))
-                    .unwrap_or_else(|| "-".into()),
-                v["gap"]
-                    .as_f64()
-                    .map(|g| format!("{g:.1e}"))
-                    .unwrap_or_else(|| "-".into()),
+                sci(&v["objective"], 6),
+                sci(&v["gap"], 1),
                 v["verify"]["verdict"].as_str().unwrap_or("-"),
             );
         }
@@ -377,24 +378,15 @@ fn main() {
                 wall,
                 rss,
                 ph["status"].as_str().unwrap_or("?"),
-                v["gap"]
-                    .as_f64()
-                    .map(|g| format!("{g:.1e}"))
-                    .unwrap_or_else(|| "-".into())
+                sci(&v["gap"], 1)
             );
         }
         println!(
             "| {name} | verify | | | | | {:.3} | | | | | | {} (objective {}, multiplex_violation {}) | |",
             v["verify"]["wall_seconds"].as_f64().unwrap_or(f64::NAN),
             v["verify"]["verdict"].as_str().unwrap_or("-"),
-            v["objective"]
-                .as_f64()
-                .map(|g| format!("{g:.6e}"))
-                .unwrap_or_else(|| "-".into()),
-            v["multiplex_violation"]
-                .as_f64()
-                .map(|g| format!("{g:.1e}"))
-                .unwrap_or_else(|| "-".into()),
+            sci(&v["objective"], 6),
+            sci(&v["multiplex_violation"], 1),
         );
     }
     println!("\nFloor: Ipopt 3.11 + MUMPS through this binding, banded double integrators (exact derivatives)\n");
