@@ -20,6 +20,7 @@ pub fn template(model: &str, plants: usize) -> Result<String, String> {
              # max_iter = 3000\n\
              # tol = 1e-8\n\
              # time_limit = 600.0\n\
+             # relax_hessian = \"auto\" # or \"exact\" (README: How it works)\n\
              # [solver.ipopt]     # any Ipopt option, e.g.\n\
              # mumps_pivot_order = 6\n"
         )
