@@ -239,6 +239,7 @@ fn templates(bin: &Path, dir: &Path) {
         ("satellite", 4),
         ("uw_vehicle", 4),
         ("rigid_body", 3),
+        ("rigid_body", 4),
         ("linear", 4),
     ] {
         let base = dir.join(format!("{model}_{m}.toml"));

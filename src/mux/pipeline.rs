@@ -167,6 +167,17 @@ pub fn solve_phase(
         // need it (MPCC on 2 of 3 satellites, 20 s maneuver: 3617 iterations and 111 s without
         // it, 616 and 6 s with it)
         default("min_refinement_steps", OptValue::Int(0));
+        if ens.plants.len() <= 4 {
+            // MUMPS unscaled (0) instead of its automatic choice (77): on degenerate
+            // relaxations the automatic scaling leaves Ipopt correcting the inertia at nearly
+            // every iteration. Measured (pipeline runs): template rigid_body with 4 plants
+            // 917 -> 126 relaxation iterations (247 -> 18 s), bodies 1, 2, 4 of it 332 -> 39;
+            // the shipped scenarios the same iterations and costs, as fast or faster (rigid
+            // bodies 2.12 -> 1.68 s); satellite pair N = 100,000 relaxation 55-70 -> 48 s;
+            // worse: the 3-satellite template (0.5 -> 1.0 s, 39 -> 33 iterations but more
+            // corrections). Not from 5 plants on: fleet M = 16 then takes over 120 s, not 18 s
+            default("mumps_scaling", OptValue::Int(0));
+        }
     }
     if warm {
         default("mu_init", OptValue::Num(1e-6));

@@ -265,3 +265,33 @@ fn relaxation_drops_the_w_v_curvature_after_an_inertia_correction() {
     );
     assert!((oe - oa).abs() <= 1e-6 * oe, "objectives {oe} vs {oa}");
 }
+
+#[test]
+fn degenerate_three_body_relaxation_converges_without_mumps_scaling() {
+    // bodies 1, 2 and 4 of the 4-rigid-body template: with MUMPS' automatic scaling Ipopt
+    // corrected the inertia at 326 of 332 relaxation iterations (63 s); unscaled, 39
+    let t = Tmp::new("unscaled");
+    let four = t.path("four.toml");
+    let o = run(&["init", "rigid_body", "--plants", "4", "-o", four.to_str().unwrap()]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let text = std::fs::read_to_string(&four).unwrap();
+    let blocks: Vec<&str> = text.split("[[plant]]").collect();
+    assert_eq!(blocks.len(), 5, "template layout changed");
+    let three = format!(
+        "{}[[plant]]{}[[plant]]{}[[plant]]{}",
+        blocks[0], blocks[1], blocks[2], blocks[4]
+    );
+    let p = t.path("three.toml");
+    std::fs::write(&p, three).unwrap();
+    let o = solve(
+        &p,
+        &t.path("out"),
+        &["--json", "--quiet", "--no-verify", "--method", "relax"],
+    );
+    // exit 1: a relaxed solution is not multiplexed
+    assert_eq!(code(&o), 1, "{}", stderr(&o));
+    let ph = json(&o)["phases"][0].clone();
+    assert_eq!(ph["status"], "solved", "{ph}");
+    let it = ph["iterations"].as_u64().unwrap();
+    assert!(it <= 100, "{it} relaxation iterations");
+}
