@@ -220,37 +220,51 @@ fn relax_method_reports_the_perspective_cost_it_minimized() {
     assert!((cost - lb).abs() <= 1e-9 * lb, "verify cost {cost} vs bound {lb}");
 }
 
+/// The text of `mux-ocp init MODEL --plants M`.
+fn template(t: &Tmp, model: &str, plants: usize) -> String {
+    let p = t.path(&format!("{model}_{plants}.toml"));
+    let o = run(&[
+        "init",
+        model,
+        "--plants",
+        &plants.to_string(),
+        "-o",
+        p.to_str().unwrap(),
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    std::fs::read_to_string(&p).unwrap()
+}
+
+/// Solve `text` with the relaxation alone; its phase, which must have converged.
+fn relax_phase(t: &Tmp, name: &str, text: &str) -> serde_json::Value {
+    let p = t.path(&format!("{name}.toml"));
+    std::fs::write(&p, text).unwrap();
+    let o = solve(
+        &p,
+        &t.path(name),
+        &["--json", "--quiet", "--no-verify", "--method", "relax"],
+    );
+    // exit 1: a relaxed solution is not multiplexed
+    assert_eq!(code(&o), 1, "{name}: {}", stderr(&o));
+    let ph = json(&o)["phases"][0].clone();
+    assert_eq!(ph["status"], "solved", "{name}: {ph}");
+    ph
+}
+
 #[test]
 fn relaxation_drops_the_w_v_curvature_after_an_inertia_correction() {
     // the 3-satellite template: its relaxation is degenerate where all torques pass through
     // zero; with the exact Hessian Ipopt corrects the inertia at most iterations and crawls
-    // (80 iterations measured), without the w v curvature it converges in about half
+    // (100 iterations measured), without the w v curvature it converges in a third of them
     let t = Tmp::new("convexify");
-    let base = t.path("three.toml");
-    let o = run(&["init", "satellite", "--plants", "3", "-o", base.to_str().unwrap()]);
-    assert_eq!(code(&o), 0, "{}", stderr(&o));
-    let text = std::fs::read_to_string(&base).unwrap();
-    let mut relax = vec![];
-    for mode in ["exact", "auto"] {
-        let p = t.path(&format!("three_{mode}.toml"));
-        std::fs::write(
-            &p,
-            text.replace("[solver]", &format!("[solver]\nrelax_hessian = \"{mode}\"")),
+    let text = template(&t, "satellite", 3);
+    let [exact, auto] = ["exact", "auto"].map(|mode| {
+        relax_phase(
+            &t,
+            &format!("three_{mode}"),
+            &text.replace("[solver]", &format!("[solver]\nrelax_hessian = \"{mode}\"")),
         )
-        .unwrap();
-        let o = solve(
-            &p,
-            &t.path(mode),
-            &["--json", "--quiet", "--no-verify", "--method", "relax"],
-        );
-        // exit 1: a relaxed solution is not multiplexed
-        assert_eq!(code(&o), 1, "{mode}: {}", stderr(&o));
-        let j = json(&o);
-        let ph = j["phases"][0].clone();
-        assert_eq!(ph["status"], "solved", "{mode}");
-        relax.push(ph);
-    }
-    let (exact, auto) = (&relax[0], &relax[1]);
+    });
     assert!(exact["hessian_convexified_at"].is_null());
     assert!(auto["hessian_convexified_at"].as_u64().is_some(), "{auto}");
     let (ie, ia) = (
@@ -271,27 +285,11 @@ fn degenerate_three_body_relaxation_converges_without_mumps_scaling() {
     // bodies 1, 2 and 4 of the 4-rigid-body template: with MUMPS' automatic scaling Ipopt
     // corrected the inertia at 326 of 332 relaxation iterations (63 s); unscaled, 39
     let t = Tmp::new("unscaled");
-    let four = t.path("four.toml");
-    let o = run(&["init", "rigid_body", "--plants", "4", "-o", four.to_str().unwrap()]);
-    assert_eq!(code(&o), 0, "{}", stderr(&o));
-    let text = std::fs::read_to_string(&four).unwrap();
+    let text = template(&t, "rigid_body", 4);
     let blocks: Vec<&str> = text.split("[[plant]]").collect();
     assert_eq!(blocks.len(), 5, "template layout changed");
-    let three = format!(
-        "{}[[plant]]{}[[plant]]{}[[plant]]{}",
-        blocks[0], blocks[1], blocks[2], blocks[4]
-    );
-    let p = t.path("three.toml");
-    std::fs::write(&p, three).unwrap();
-    let o = solve(
-        &p,
-        &t.path("out"),
-        &["--json", "--quiet", "--no-verify", "--method", "relax"],
-    );
-    // exit 1: a relaxed solution is not multiplexed
-    assert_eq!(code(&o), 1, "{}", stderr(&o));
-    let ph = json(&o)["phases"][0].clone();
-    assert_eq!(ph["status"], "solved", "{ph}");
+    let three = [blocks[0], blocks[1], blocks[2], blocks[4]].join("[[plant]]");
+    let ph = relax_phase(&t, "three", &three);
     let it = ph["iterations"].as_u64().unwrap();
     assert!(it <= 100, "{it} relaxation iterations");
 }
