@@ -290,7 +290,11 @@ fn ipopt_options(ens: &Ensemble, time_limit: Option<f64>) -> Result<Vec<(String,
         // superlinearly; from 5 plants on, the automatic choice is several times faster
         (
             "mumps_pivot_order".into(),
-            OptValue::Int(if ens.plants.len() <= 4 { 6 } else { 7 }),
+            OptValue::Int(if ens.plants.len() <= crate::mux::pipeline::MUMPS_SMALL_FLEET {
+                6
+            } else {
+                7
+            }),
         ),
     ];
     if let Some(t) = time_limit.or(s.time_limit) {
@@ -344,7 +348,6 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             label: String::new(),
         },
         quiet: a.quiet,
-        relax_hessian: ens.solver.relax_hessian.unwrap_or_default(),
     };
     let warm = match &a.warm_start {
         Some(p) => Some(csvio::read(p, &ens)?.0),

@@ -107,9 +107,11 @@ pub struct RunOptions {
     pub log: ipopt::LogTarget,
     /// No progress on stderr.
     pub quiet: bool,
-    /// Hessian of the relaxation.
-    pub relax_hessian: crate::scenario::RelaxHessian,
 }
+
+/// Up to this many plants MUMPS runs with the settings chosen for small fleets (QAMD ordering;
+/// unscaled relaxation and fixed-schedule solves); larger fleets keep MUMPS' automatic choices.
+pub const MUMPS_SMALL_FLEET: usize = 4;
 
 /// Error that stops a run before a result exists.
 #[derive(Debug)]
@@ -127,8 +129,8 @@ pub fn solve_phase(
     let t0 = Instant::now();
     let mut b = build(ens, form);
     let x0 = b.nlp.to_scaled(&b.pack(ens, start));
-    b.nlp.convexify_on_inertia =
-        *form == Formulation::Relax && opts.relax_hessian == crate::scenario::RelaxHessian::Auto;
+    b.nlp.convexify_on_inertia = *form == Formulation::Relax
+        && ens.solver.relax_hessian.unwrap_or_default() == crate::scenario::RelaxHessian::Auto;
     let quiet = opts.quiet;
     let pname = name.to_string();
     let mut last = Instant::now() - std::time::Duration::from_secs(1);
@@ -167,7 +169,7 @@ pub fn solve_phase(
         // need it (MPCC on 2 of 3 satellites, 20 s maneuver: 3617 iterations and 111 s without
         // it, 616 and 6 s with it)
         default("min_refinement_steps", OptValue::Int(0));
-        if ens.plants.len() <= 4 {
+        if ens.plants.len() <= MUMPS_SMALL_FLEET {
             // MUMPS unscaled (0) instead of its automatic choice (77): on degenerate
             // relaxations the automatic scaling leaves Ipopt correcting the inertia at nearly
             // every iteration. Measured (pipeline runs): template rigid_body with 4 plants

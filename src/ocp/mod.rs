@@ -714,6 +714,8 @@ impl ipopt::Nlp for ElementNlp {
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
         v.iter_mut().for_each(|a| *a = 0.0);
         let mut y = [0.0; MAXV];
+        // after the switch the w v pairs are left out (see `convexify_on_inertia`)
+        let convex = self.convexified_at.is_some();
         for e in &self.elements {
             if e.hpairs.is_empty() {
                 continue;
@@ -739,13 +741,17 @@ impl ipopt::Nlp for ElementNlp {
                 _ => 0,
             };
             let mut yd = [HyperDual64::from_re(0.0); MAXV];
-            // hyper-duals only for the pairs the closed form does not cover (the relaxed w v)
-            if e.hpairs.iter().any(|&(a, b)| a >= nxc || b >= nxc) {
+            // hyper-duals only for the pairs evaluated here that the closed form does not cover
+            // (the relaxed w v, unless they are left out)
+            if e.hpairs
+                .iter()
+                .zip(&e.wv_pair)
+                .any(|(&(a, b), &wv)| !(convex && wv) && (a >= nxc || b >= nxc))
+            {
                 for j in 0..nv {
                     yd[j] = HyperDual64::from_re(y[j]);
                 }
             }
-            let convex = self.convexified_at.is_some();
             for (slot, &(a, b)) in e.hpairs.iter().enumerate() {
                 if convex && e.wv_pair[slot] {
                     continue;
