@@ -17,7 +17,10 @@ SUDO=""
 need=()
 pkg-config --exists ipopt 2>/dev/null || need+=(coinor-libipopt-dev)
 command -v pkg-config >/dev/null 2>&1 || need+=(pkg-config)
-if [ $openblas -eq 1 ] && ! /sbin/ldconfig -p 2>/dev/null | grep -q 'libopenblas\.so\.0'; then
+# The linker cache is read whole into a variable: a pipe into `grep -q` or an awk that exits at
+# the first match closes early, and under pipefail ldconfig's SIGPIPE (141) would end the script.
+ldcache=$(/sbin/ldconfig -p 2>/dev/null || true)
+if [ $openblas -eq 1 ] && [[ "$ldcache" != *libopenblas.so.0* ]]; then
   need+=(libopenblas0-serial)
 fi
 if [ ${#need[@]} -gt 0 ]; then
@@ -26,5 +29,6 @@ if [ ${#need[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need[@]}" >/dev/null
 fi
 pkg-config --modversion ipopt >/dev/null
-blas=$(/sbin/ldconfig -p 2>/dev/null | awk '/libblas\.so\.3 /{print $NF; exit}')
+ldcache=$(/sbin/ldconfig -p 2>/dev/null || true)
+blas=$(awk '/libblas\.so\.3 /{print $NF; exit}' <<<"$ldcache")
 echo "setup: Ipopt $(pkg-config --modversion ipopt) found; BLAS $(readlink -f "$blas" 2>/dev/null || echo unknown)" >&2
