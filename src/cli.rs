@@ -249,6 +249,7 @@ pub fn run(cli: Cli) -> Result<u8, InputError> {
         Cmd::Check { scenarios } => {
             for s in &scenarios {
                 let e = scenario::load(s)?;
+                ipopt_options(&e, None)?;
                 eprintln!(
                     "{}: ok ({} plants, N = {}, h = {}, m = {})",
                     s.display(),
@@ -303,6 +304,7 @@ fn ipopt_options(ens: &Ensemble, time_limit: Option<f64>) -> Result<Vec<(String,
         }
         o.push(("max_cpu_time".into(), OptValue::Num(t)));
     }
+    let mut user = vec![];
     for (k, v) in &s.ipopt {
         let ov = match v {
             toml::Value::String(x) => OptValue::Str(x.clone()),
@@ -310,15 +312,68 @@ fn ipopt_options(ens: &Ensemble, time_limit: Option<f64>) -> Result<Vec<(String,
             toml::Value::Float(f) => OptValue::Num(*f),
             _ => {
                 return Err(input(format!(
-                    "{}: `solver.ipopt.{k}`: must be a string, integer or float",
-                    ens.path.display()
+                    "{}{}: `solver.ipopt.{k}`: must be a string, integer or float",
+                    ens.path.display(),
+                    key_line(&ens.text, k)
                 )));
             }
         };
-        o.retain(|(kk, _)| kk != k);
-        o.push((k.clone(), ov));
+        user.push((k.clone(), ov));
+    }
+    // ask Ipopt now, so that `check` gives the message and a solve never starts with a bad one
+    if let Err(r) = crate::ipopt::probe_options(&mut user) {
+        let path = ens.path.display();
+        return Err(input(match r.index {
+            Some(i) => {
+                let (k, v) = &user[i];
+                let shown = match v {
+                    OptValue::Str(x) => format!("{x:?}"),
+                    OptValue::Int(x) => x.to_string(),
+                    OptValue::Num(x) => format!("{x:?}"),
+                };
+                format!(
+                    "{path}{}: `solver.ipopt.{k}` = {shown}: Ipopt rejects it: {}",
+                    key_line(&ens.text, k),
+                    r.why
+                )
+            }
+            None => format!(
+                "{path}: `solver.ipopt`: Ipopt refuses these options when a solve starts: {}",
+                r.why
+            ),
+        }));
+    }
+    for (k, v) in user {
+        o.retain(|(kk, _)| *kk != k);
+        o.push((k, v));
     }
     Ok(o)
+}
+
+/// ", line L" of `key = ...` inside the scenario's `[solver.ipopt]` table (or anywhere, if the
+/// table is written inline), for messages; empty when not found.
+fn key_line(text: &str, key: &str) -> String {
+    let is_key = |l: &str| {
+        l.strip_prefix(key)
+            .or_else(|| l.strip_prefix(&format!("\"{key}\"")))
+            .is_some_and(|r| r.trim_start().starts_with('='))
+    };
+    let mut section = String::new();
+    let mut anywhere = None;
+    for (i, raw) in text.lines().enumerate() {
+        let l = raw.trim();
+        if l.starts_with('[') {
+            section = l.trim_matches(|c| c == '[' || c == ']').trim().to_string();
+            continue;
+        }
+        if section == "solver.ipopt" && is_key(l) {
+            return format!(", line {}", i + 1);
+        }
+        if anywhere.is_none() && l.contains(key) && l.contains('=') {
+            anywhere = Some(i + 1);
+        }
+    }
+    anywhere.map(|n| format!(", line {n}")).unwrap_or_default()
 }
 
 fn stem(p: &Path) -> String {

@@ -384,6 +384,216 @@ impl LogTarget {
     }
 }
 
+/// Set one option on `prob`; false when Ipopt rejects it (unknown name, wrong type, bad value).
+fn add_option(prob: sys::IpoptProblem, k: &str, v: &OptValue) -> bool {
+    let key = CString::new(k).unwrap_or_default();
+    // SAFETY: `prob` is a live problem; Ipopt copies the strings.
+    unsafe {
+        match v {
+            OptValue::Str(s) => {
+                let val = CString::new(s.as_str()).unwrap_or_default();
+                sys::AddIpoptStrOption(prob, key.as_ptr() as *mut _, val.as_ptr() as *mut _) != 0
+            }
+            OptValue::Int(i) => match sys::Int::try_from(*i) {
+                Ok(i) => sys::AddIpoptIntOption(prob, key.as_ptr() as *mut _, i) != 0,
+                Err(_) => false,
+            },
+            OptValue::Num(x) => sys::AddIpoptNumOption(prob, key.as_ptr() as *mut _, *x) != 0,
+        }
+    }
+}
+
+/// Run `f` with the process's stdout (fd 1) sent to an unlinked temporary file and return what
+/// was written there. Ipopt explains a rejected option on its console journal, stdout, where it
+/// would land ahead of `--json` output. If the redirection cannot be set up, `f` runs as is.
+fn capture_stdout<T>(f: impl FnOnce() -> T) -> (T, String) {
+    use std::io::{Read, Seek, Write};
+    use std::os::fd::AsRawFd;
+    let path = std::env::temp_dir().join(format!(
+        "mux-ocp-ipopt-{}-{}.txt",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0)
+    ));
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create_new(true)
+        .open(&path);
+    let _ = std::fs::remove_file(&path);
+    let Ok(mut file) = file else {
+        return (f(), String::new());
+    };
+    let _ = std::io::stdout().flush();
+    // SAFETY: plain descriptor calls; fd 1 is restored before returning and C's buffered
+    // stdout is flushed on both sides of the switch, so nothing crosses over.
+    let saved = unsafe {
+        libc::fflush(std::ptr::null_mut());
+        libc::dup(1)
+    };
+    if saved < 0 || unsafe { libc::dup2(file.as_raw_fd(), 1) } < 0 {
+        if saved >= 0 {
+            unsafe { libc::close(saved) };
+        }
+        return (f(), String::new());
+    }
+    let out = f();
+    // SAFETY: as above.
+    unsafe {
+        libc::fflush(std::ptr::null_mut());
+        libc::dup2(saved, 1);
+        libc::close(saved);
+    }
+    let mut text = String::new();
+    if file.rewind().is_ok() {
+        let _ = file.read_to_string(&mut text);
+    }
+    (out, text)
+}
+
+/// min (x - 1/2)^2 on [0, 1]: the problem options are tried on.
+struct Probe;
+impl Nlp for Probe {
+    fn n(&self) -> usize {
+        1
+    }
+    fn m(&self) -> usize {
+        0
+    }
+    fn var_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        (vec![0.0], vec![1.0])
+    }
+    fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        (vec![], vec![])
+    }
+    fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
+        (vec![], vec![])
+    }
+    fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
+        (vec![0], vec![0])
+    }
+    fn f(&mut self, x: &[f64]) -> f64 {
+        (x[0] - 0.5).powi(2)
+    }
+    fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
+        g[0] = 2.0 * (x[0] - 0.5);
+    }
+    fn g(&mut self, _x: &[f64], _g: &mut [f64]) {}
+    fn jac_values(&mut self, _x: &[f64], _v: &mut [f64]) {}
+    fn hess_values(&mut self, _x: &[f64], sigma: f64, _l: &[f64], v: &mut [f64]) {
+        v[0] = 2.0 * sigma;
+    }
+}
+
+/// Why [`probe_options`] refused the options.
+#[derive(Debug)]
+pub struct OptionRejected {
+    /// Index of the option Ipopt rejected when it was set; None when Ipopt accepted each one
+    /// but refused the set when a solve started (a `linear_solver` whose library is missing).
+    pub index: Option<usize>,
+    /// Ipopt's explanation, its lines joined by " | ".
+    pub why: String,
+}
+
+/// Check options against Ipopt before anything is solved, on a one-variable problem: each
+/// option is set (a TOML integer given for a real-valued option, `mumps_pivtol = 0`, becomes
+/// that real number; an integral float for an integer option, `max_iter = 100.0`, that
+/// integer), then a solve of zero iterations starts with all of them, which is where Ipopt
+/// loads the linear solver. Ipopt's console output is captured for the explanation.
+pub fn probe_options(options: &mut [(String, OptValue)]) -> Result<(), OptionRejected> {
+    if options.is_empty() {
+        return Ok(());
+    }
+    let one_line = |text: &str| -> String {
+        let lines: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
+        lines.join(" | ")
+    };
+    let (mut xl, mut xu) = ([0.0], [1.0]);
+    // SAFETY: one variable, no constraints: the arrays have the stated sizes. The problem is
+    // never solved, so the callbacks never run.
+    let prob = unsafe {
+        sys::CreateIpoptProblem(
+            1,
+            xl.as_mut_ptr(),
+            xu.as_mut_ptr(),
+            0,
+            std::ptr::null_mut(),
+            std::ptr::null_mut(),
+            0,
+            0,
+            0,
+            cb_f,
+            cb_g,
+            cb_grad_f,
+            cb_jac,
+            cb_h,
+        )
+    };
+    if prob.is_null() {
+        return Ok(()); // the real solve reports it
+    }
+    let mut res = Ok(());
+    for (i, (k, v)) in options.iter_mut().enumerate() {
+        let (ok, why) = capture_stdout(|| add_option(prob, k, v));
+        if ok {
+            continue;
+        }
+        let other = match *v {
+            OptValue::Int(x) => Some(OptValue::Num(x as f64)),
+            OptValue::Num(x) if x.fract() == 0.0 && x.abs() < 2e9 => Some(OptValue::Int(x as i64)),
+            _ => None,
+        };
+        let wrong_type = |t: &str| t.contains("but it is of type");
+        let why = match other {
+            Some(o) => match capture_stdout(|| add_option(prob, k, &o)) {
+                (true, _) => {
+                    *v = o;
+                    continue;
+                }
+                // the value had the wrong type and the other one is out of range: say that
+                (false, why2) if wrong_type(&why) && !wrong_type(&why2) => why2,
+                _ => why,
+            },
+            None => why,
+        };
+        let why = one_line(&why);
+        res = Err(OptionRejected {
+            index: Some(i),
+            why: if why.is_empty() {
+                "not a valid value (integers must fit in 32 bits)".into()
+            } else {
+                why
+            },
+        });
+        break;
+    }
+    // SAFETY: created above, freed once.
+    unsafe { sys::FreeIpoptProblem(prob) };
+    res?;
+    // options that write files or only change what is printed stay out of the trial solve
+    let quiet = |k: &str| k == "output_file" || k.starts_with("print_") || k.ends_with("print_level");
+    let mut trial: Vec<(String, OptValue)> = options.iter().filter(|(k, _)| !quiet(k)).cloned().collect();
+    trial.push(("max_iter".into(), OptValue::Int(0)));
+    trial.push(("print_level".into(), OptValue::Int(5)));
+    let (sol, text) = capture_stdout(|| solve(&mut Probe, &[0.5], &trial, &LogTarget::default()));
+    match sol {
+        Ok(s) if s.code == ReturnCode::InvalidOption => {
+            // Ipopt's "Exception message:" and what follows, up to its EXIT line
+            let from = text
+                .find("Exception message:")
+                .map_or(0, |f| f + "Exception message:".len());
+            let to = text[from..].find("EXIT:").map_or(text.len(), |e| from + e);
+            Err(OptionRejected {
+                index: None,
+                why: one_line(&text[from..to]),
+            })
+        }
+        _ => Ok(()),
+    }
+}
+
 /// Solve `nlp` from `x0` with the given options. Ipopt's console output is off (print_level 0,
 /// no banner) unless the options say otherwise; `log.file` receives the full log.
 pub fn solve(
@@ -428,20 +638,7 @@ pub fn solve(
         }
     }
     let owner = Owner(prob);
-    let set = |k: &str, v: &OptValue| -> bool {
-        let key = CString::new(k).unwrap_or_default();
-        // SAFETY: Ipopt copies the strings.
-        unsafe {
-            match v {
-                OptValue::Str(s) => {
-                    let val = CString::new(s.as_str()).unwrap_or_default();
-                    sys::AddIpoptStrOption(owner.0, key.as_ptr() as *mut _, val.as_ptr() as *mut _) != 0
-                }
-                OptValue::Int(i) => sys::AddIpoptIntOption(owner.0, key.as_ptr() as *mut _, *i as sys::Int) != 0,
-                OptValue::Num(x) => sys::AddIpoptNumOption(owner.0, key.as_ptr() as *mut _, *x) != 0,
-            }
-        }
-    };
+    let set = |k: &str, v: &OptValue| add_option(owner.0, k, v);
     set("print_level", &OptValue::Int(0));
     set("sb", &OptValue::Str("yes".into()));
     for (k, v) in options {

@@ -16,9 +16,20 @@ fn scen_case(name: &str, text: &str, expect: &[&str]) {
         assert!(e.contains(x), "{name}: message lacks {x:?}: {e}");
     }
     assert!(!e.contains("panicked"), "{name}: panic: {e}");
+    // nothing on stdout, where --json output goes (Ipopt explains a bad option there)
+    assert!(
+        o.stdout.is_empty(),
+        "{name}: stdout: {}",
+        String::from_utf8_lossy(&o.stdout)
+    );
     // solve gives the same message and exit code
-    let o2 = solve(&p, &t.path("out"), &["--quiet"]);
+    let o2 = solve(&p, &t.path("out"), &["--quiet", "--json"]);
     assert_eq!(code(&o2), 2, "{name} (solve): {}", stderr(&o2));
+    assert!(
+        o2.stdout.is_empty(),
+        "{name} (solve): stdout: {}",
+        String::from_utf8_lossy(&o2.stdout)
+    );
 }
 
 fn base() -> String {
@@ -44,6 +55,26 @@ fn scenario_corpus() {
             "relax_hessian",
             format!("{b}\n[solver]\nrelax_hessian = \"newton\"\n"),
             vec!["relax_hessian", "line", "`auto` or `exact`"],
+        ),
+        (
+            "ipopt_unknown_option",
+            format!("{b}\n[solver.ipopt]\nno_such_option = 3\n"),
+            vec!["`solver.ipopt.no_such_option` = 3", "line 26", "not a valid option"],
+        ),
+        (
+            "ipopt_out_of_range",
+            format!("{b}\n[solver.ipopt]\nmu_strategy = \"adaptive\"\nmumps_pivtol = 2\n"),
+            vec!["`solver.ipopt.mumps_pivtol` = 2", "line 27", "0 <= (1e-06) <= 1"],
+        ),
+        (
+            "ipopt_wrong_type",
+            format!("{b}\n[solver]\nipopt = {{ mu_strategy = 3 }}\n"),
+            vec!["`solver.ipopt.mu_strategy` = 3", "line 26", "of type  String"],
+        ),
+        (
+            "ipopt_missing_linear_solver",
+            format!("{b}\n[solver.ipopt]\nlinear_solver = \"ma27\"\n"),
+            vec!["`solver.ipopt`", "MA27 not available", "libhsl.so"],
         ),
         (
             "zero_step",
@@ -210,6 +241,43 @@ fn missing_file_and_bad_method_and_bad_option() {
     assert!(stderr(&o).contains("no_such_option"), "{}", stderr(&o));
     let o = run(&["solve"]);
     assert_eq!(code(&o), 2);
+}
+
+#[test]
+fn ipopt_options_written_with_the_other_number_type_are_taken() {
+    // `max_iter = 2.0` (a float for an integer option) must reach Ipopt as 2, and
+    // `tol = 1` (an integer for a real option) as 1.0; each is seen in the result
+    let t = Tmp::new("opt-types");
+    let run_with = |extra: &str| {
+        let p = t.path("o.toml");
+        std::fs::write(&p, format!("{}\n[solver.ipopt]\n{extra}\n", base())).unwrap();
+        let o = solve(
+            &p,
+            &t.path("out"),
+            &["--quiet", "--json", "--method", "relax", "--no-verify"],
+        );
+        (code(&o), json(&o))
+    };
+    let (c, j) = run_with("max_iter = 2.0");
+    assert_eq!(c, 1, "{j}");
+    assert_eq!(j["status"], "max_iter", "{j}");
+    assert_eq!(j["phases"][0]["iterations"], 2, "{j}");
+    // a relaxed result is not multiplexed: exit 1 with status solved
+    let (c0, j0) = run_with("mu_strategy = \"adaptive\"");
+    let (c1, j1) = run_with("tol = 1");
+    assert_eq!((c0, c1), (1, 1), "{j0} {j1}");
+    assert_eq!(
+        (&j0["status"], &j1["status"]),
+        (&"solved".into(), &"solved".into()),
+        "{j0} {j1}"
+    );
+    let its = |j: &serde_json::Value| j["phases"][0]["iterations"].as_u64().unwrap();
+    assert!(
+        its(&j1) < its(&j0),
+        "tol = 1 did not loosen the tolerance: {} vs {}",
+        its(&j1),
+        its(&j0)
+    );
 }
 
 fn csv_case(name: &str, edit: impl Fn(&mut Vec<String>, &mut Vec<Vec<String>>), expect: &[&str]) {
