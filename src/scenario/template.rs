@@ -22,7 +22,7 @@ pub fn template(model: &str, plants: usize) -> Result<String, String> {
              # time_limit = 600.0\n\
              # relax_hessian = \"auto\" # or \"exact\" (README: How it works)\n\
              # [solver.ipopt]     # any Ipopt option, e.g.\n\
-             # mumps_pivot_order = 6\n"
+             # mumps_scaling = 1  # faster where the relaxation corrects the inertia often (README: Degenerate relaxations)\n"
         )
     };
     let mut s;
