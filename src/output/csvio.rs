@@ -105,8 +105,16 @@ pub fn read(path: &Path, ens: &Ensemble) -> Result<(Trajectory, CsvExtras), Inpu
     expected.push("z2".into());
     let missing: Vec<&String> = expected.iter().filter(|c| find(c).is_none()).collect();
     if !missing.is_empty() {
+        // a whole header in one cell: another separator than the comma
+        let sep = match headers.as_slice() {
+            [one] => [';', '\t', '|', ' '].into_iter().find(|c| one.contains(*c)),
+            _ => None,
+        };
+        let hint = sep.map_or(String::new(), |c| {
+            format!("the header is one column holding {c:?}: the file must be comma-separated; ")
+        });
         return Err(e(format!(
-            "missing column(s) {}; the scenario {} expects: {}",
+            "{hint}missing column(s) {}; the scenario {} expects: {}",
             missing.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", "),
             ens.path.display(),
             expected.join(",")

@@ -312,6 +312,14 @@ fn csv_corpus() {
         &["missing column", "sat1.pi"],
     );
     csv_case(
+        "semicolon_separated",
+        |h, rows| {
+            *h = vec![h.join(";")];
+            rows.iter_mut().for_each(|r| *r = vec![r.join(";")]);
+        },
+        &["one column holding ';'", "comma-separated", "missing column"],
+    );
+    csv_case(
         "extra_column",
         |h, rows| {
             h.push("bogus".into());
