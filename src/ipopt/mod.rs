@@ -453,9 +453,28 @@ fn capture_stdout<T>(f: impl FnOnce() -> T) -> (T, String) {
     (out, text)
 }
 
-/// min (x - 1/2)^2 on [0, 1]: the problem options are tried on.
-struct Probe;
-impl Nlp for Probe {
+/// min (x - c)^2 on [lo, hi], one variable and no constraints: the problem [`probe_options`]
+/// tries options on. `nan_above` makes f NaN and `panic_above` the gradient panic beyond those
+/// points (the tests' faulty callbacks).
+struct OneVar {
+    lo: f64,
+    hi: f64,
+    c: f64,
+    nan_above: f64,
+    panic_above: f64,
+}
+impl OneVar {
+    fn plain(lo: f64, hi: f64, c: f64) -> Self {
+        OneVar {
+            lo,
+            hi,
+            c,
+            nan_above: f64::INFINITY,
+            panic_above: f64::INFINITY,
+        }
+    }
+}
+impl Nlp for OneVar {
     fn n(&self) -> usize {
         1
     }
@@ -463,7 +482,7 @@ impl Nlp for Probe {
         0
     }
     fn var_bounds(&self) -> (Vec<f64>, Vec<f64>) {
-        (vec![0.0], vec![1.0])
+        (vec![self.lo], vec![self.hi])
     }
     fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
         (vec![], vec![])
@@ -475,10 +494,15 @@ impl Nlp for Probe {
         (vec![0], vec![0])
     }
     fn f(&mut self, x: &[f64]) -> f64 {
-        (x[0] - 0.5).powi(2)
+        if x[0] > self.nan_above {
+            f64::NAN
+        } else {
+            (x[0] - self.c).powi(2)
+        }
     }
     fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
-        g[0] = 2.0 * (x[0] - 0.5);
+        assert!(x[0] <= self.panic_above, "deliberate panic inside a callback");
+        g[0] = 2.0 * (x[0] - self.c);
     }
     fn g(&mut self, _x: &[f64], _g: &mut [f64]) {}
     fn jac_values(&mut self, _x: &[f64], _v: &mut [f64]) {}
@@ -577,7 +601,8 @@ pub fn probe_options(options: &mut [(String, OptValue)]) -> Result<(), OptionRej
     let mut trial: Vec<(String, OptValue)> = options.iter().filter(|(k, _)| !quiet(k)).cloned().collect();
     trial.push(("max_iter".into(), OptValue::Int(0)));
     trial.push(("print_level".into(), OptValue::Int(5)));
-    let (sol, text) = capture_stdout(|| solve(&mut Probe, &[0.5], &trial, &LogTarget::default()));
+    let (sol, text) =
+        capture_stdout(|| solve(&mut OneVar::plain(0.0, 1.0, 0.5), &[0.5], &trial, &LogTarget::default()));
     match sol {
         Ok(s) if s.code == ReturnCode::InvalidOption => {
             // Ipopt's "Exception message:" and what follows, up to its EXIT line
@@ -706,44 +731,20 @@ mod tests {
     use super::*;
 
     /// min (x - 2)^2 on [-10, 10]; f is NaN for x > 1.5 and the gradient panics for x > 1.9.
-    struct Nasty;
-    impl Nlp for Nasty {
-        fn n(&self) -> usize {
-            1
-        }
-        fn m(&self) -> usize {
-            0
-        }
-        fn var_bounds(&self) -> (Vec<f64>, Vec<f64>) {
-            (vec![-10.0], vec![10.0])
-        }
-        fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
-            (vec![], vec![])
-        }
-        fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
-            (vec![], vec![])
-        }
-        fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
-            (vec![0], vec![0])
-        }
-        fn f(&mut self, x: &[f64]) -> f64 {
-            if x[0] > 1.5 { f64::NAN } else { (x[0] - 2.0).powi(2) }
-        }
-        fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
-            assert!(x[0] <= 1.9, "deliberate panic inside a callback");
-            g[0] = 2.0 * (x[0] - 2.0);
-        }
-        fn g(&mut self, _x: &[f64], _g: &mut [f64]) {}
-        fn jac_values(&mut self, _x: &[f64], _v: &mut [f64]) {}
-        fn hess_values(&mut self, _x: &[f64], sigma: f64, _l: &[f64], v: &mut [f64]) {
-            v[0] = 2.0 * sigma;
+    fn nasty() -> OneVar {
+        OneVar {
+            lo: -10.0,
+            hi: 10.0,
+            c: 2.0,
+            nan_above: 1.5,
+            panic_above: 1.9,
         }
     }
 
     #[test]
     fn nan_and_panics_in_callbacks_are_failed_evaluations_not_crashes() {
         let s = solve(
-            &mut Nasty,
+            &mut nasty(),
             &[0.0],
             &[("max_iter".into(), OptValue::Int(50))],
             &LogTarget::default(),
@@ -760,7 +761,7 @@ mod tests {
     #[test]
     fn unknown_option_is_a_setup_error() {
         let e = solve(
-            &mut Nasty,
+            &mut nasty(),
             &[0.0],
             &[("no_such_option".into(), OptValue::Int(1))],
             &LogTarget::default(),
