@@ -384,6 +384,34 @@ impl LogTarget {
     }
 }
 
+/// Ipopt's problem object for `nlp`'s sizes, bounds and sparsity counts, with our callbacks;
+/// null when Ipopt refuses it.
+fn create_problem(nlp: &dyn Nlp) -> sys::IpoptProblem {
+    let (mut xl, mut xu) = nlp.var_bounds();
+    let (mut gl, mut gu) = nlp.con_bounds();
+    let nj = nlp.jac_structure().0.len();
+    let nh = nlp.hess_structure().0.len();
+    // SAFETY: arrays are of the stated sizes; Ipopt copies them.
+    unsafe {
+        sys::CreateIpoptProblem(
+            nlp.n() as sys::Index,
+            xl.as_mut_ptr(),
+            xu.as_mut_ptr(),
+            nlp.m() as sys::Index,
+            gl.as_mut_ptr(),
+            gu.as_mut_ptr(),
+            nj as sys::Index,
+            nh as sys::Index,
+            0,
+            cb_f,
+            cb_g,
+            cb_grad_f,
+            cb_jac,
+            cb_h,
+        )
+    }
+}
+
 /// Set one option on `prob`; false when Ipopt rejects it (unknown name, wrong type, bad value).
 fn add_option(prob: sys::IpoptProblem, k: &str, v: &OptValue) -> bool {
     let key = CString::new(k).unwrap_or_default();
@@ -534,27 +562,8 @@ pub fn probe_options(options: &mut [(String, OptValue)]) -> Result<(), OptionRej
         let lines: Vec<&str> = text.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
         lines.join(" | ")
     };
-    let (mut xl, mut xu) = ([0.0], [1.0]);
-    // SAFETY: one variable, no constraints: the arrays have the stated sizes. The problem is
-    // never solved, so the callbacks never run.
-    let prob = unsafe {
-        sys::CreateIpoptProblem(
-            1,
-            xl.as_mut_ptr(),
-            xu.as_mut_ptr(),
-            0,
-            std::ptr::null_mut(),
-            std::ptr::null_mut(),
-            0,
-            0,
-            0,
-            cb_f,
-            cb_g,
-            cb_grad_f,
-            cb_jac,
-            cb_h,
-        )
-    };
+    // never solved, so the callbacks never run
+    let prob = create_problem(&OneVar::plain(0.0, 1.0, 0.5));
     if prob.is_null() {
         return Ok(()); // the real solve reports it
     }
@@ -629,29 +638,7 @@ pub fn solve(
 ) -> Result<Solution, SetupError> {
     let n = nlp.n();
     let m = nlp.m();
-    let (mut xl, mut xu) = nlp.var_bounds();
-    let (mut gl, mut gu) = nlp.con_bounds();
-    let nj = nlp.jac_structure().0.len();
-    let nh = nlp.hess_structure().0.len();
-    // SAFETY: arrays are of the stated sizes; Ipopt copies them.
-    let prob = unsafe {
-        sys::CreateIpoptProblem(
-            n as sys::Index,
-            xl.as_mut_ptr(),
-            xu.as_mut_ptr(),
-            m as sys::Index,
-            gl.as_mut_ptr(),
-            gu.as_mut_ptr(),
-            nj as sys::Index,
-            nh as sys::Index,
-            0,
-            cb_f,
-            cb_g,
-            cb_grad_f,
-            cb_jac,
-            cb_h,
-        )
-    };
+    let prob = create_problem(nlp);
     if prob.is_null() {
         return Err(SetupError::Create);
     }
