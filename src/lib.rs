@@ -15,6 +15,7 @@
 
 pub mod cli;
 pub mod ipopt;
+pub mod ldl;
 pub mod lie;
 pub mod mux;
 pub mod ocp;

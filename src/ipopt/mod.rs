@@ -3,6 +3,7 @@
 //! `ApplicationReturnStatus`. No panic ever unwinds across the FFI boundary: a panic or a
 //! non-finite value inside a callback is reported to Ipopt as a failed evaluation.
 
+pub mod ma27;
 pub mod sys;
 
 use std::ffi::CString;
@@ -153,6 +154,8 @@ pub struct Solution {
     pub callback_seconds: f64,
     /// Number of failed evaluations reported to Ipopt (NaN/inf or panic).
     pub failed_evaluations: usize,
+    /// Counts of our factorization, when `linear_solver` was [`LDL`] (MUMPS keeps its own).
+    pub ldl: Option<ma27::Counts>,
 }
 
 /// Error before Ipopt ran.
@@ -628,6 +631,10 @@ pub fn probe_options(options: &mut [(String, OptValue)]) -> Result<(), OptionRej
     }
 }
 
+/// The value of `linear_solver` that selects [`crate::ldl`] (Ipopt itself is told `ma27`, whose
+/// routines [`ma27::install`] replaces).
+pub const LDL: &str = "mux-ldl";
+
 /// Solve `nlp` from `x0` with the given options. Ipopt's console output is off (print_level 0,
 /// no banner) unless the options say otherwise; `log.file` receives the full log.
 pub fn solve(
@@ -651,13 +658,22 @@ pub fn solve(
     }
     let owner = Owner(prob);
     let set = |k: &str, v: &OptValue| add_option(owner.0, k, v);
+    let mut ldl = false;
     set("print_level", &OptValue::Int(0));
     set("sb", &OptValue::Str("yes".into()));
     for (k, v) in options {
+        if k == "linear_solver" && matches!(v, OptValue::Str(x) if x == LDL) {
+            // ours, served through Ipopt's MA27 entry points
+            ma27::install();
+            set(k, &OptValue::Str("ma27".into()));
+            ldl = true;
+            continue;
+        }
         if !set(k, v) {
             return Err(SetupError::BadOption(format!("`{k}` = {v:?}")));
         }
     }
+    ma27::prepare(m);
     if let Some(f) = &log.part() {
         let p = CString::new(f.to_string_lossy().as_bytes()).unwrap_or_default();
         // SAFETY: path copied by Ipopt.
@@ -693,6 +709,7 @@ pub fn solve(
             &mut ctx as *mut Ctx as *mut c_void,
         )
     };
+    let counts = ma27::release();
     // freeing the problem closes Ipopt's log file; a log that cannot be kept must not cost the
     // solution
     drop(owner);
@@ -710,6 +727,7 @@ pub fn solve(
         regularized_iterations: ctx.regularized,
         callback_seconds: ctx.cb_time,
         failed_evaluations: ctx.failed,
+        ldl: ldl.then_some(counts),
     })
 }
 

@@ -62,7 +62,59 @@ pub type Intermediate_CB = extern "C" fn(
     user_data: UserDataPtr,
 ) -> Bool;
 
+/// MA27's routines as Ipopt's linear-solver loader calls them (HSLLoader.h, Fortran convention).
+pub type Ma27ad = extern "C" fn(
+    n: *mut c_int,
+    nz: *mut c_int,
+    irn: *const c_int,
+    icn: *const c_int,
+    iw: *mut c_int,
+    liw: *mut c_int,
+    ikeep: *mut c_int,
+    iw1: *mut c_int,
+    nsteps: *mut c_int,
+    iflag: *mut c_int,
+    icntl: *mut c_int,
+    cntl: *mut f64,
+    info: *mut c_int,
+    ops: *mut f64,
+);
+pub type Ma27bd = extern "C" fn(
+    n: *mut c_int,
+    nz: *mut c_int,
+    irn: *const c_int,
+    icn: *const c_int,
+    a: *mut f64,
+    la: *mut c_int,
+    iw: *mut c_int,
+    liw: *mut c_int,
+    ikeep: *mut c_int,
+    nsteps: *mut c_int,
+    maxfrt: *mut c_int,
+    iw1: *mut c_int,
+    icntl: *mut c_int,
+    cntl: *mut f64,
+    info: *mut c_int,
+);
+pub type Ma27cd = extern "C" fn(
+    n: *mut c_int,
+    a: *mut f64,
+    la: *mut c_int,
+    iw: *mut c_int,
+    liw: *mut c_int,
+    w: *mut f64,
+    maxfrt: *mut c_int,
+    rhs: *mut f64,
+    iw1: *mut c_int,
+    nsteps: *mut c_int,
+    icntl: *mut c_int,
+    info: *mut c_int,
+);
+pub type Ma27id = extern "C" fn(icntl: *mut c_int, cntl: *mut f64);
+
 unsafe extern "C" {
+    /// Ipopt's loader hook: the MA27 routines `linear_solver = ma27` will call.
+    pub fn LSL_setMA27(ma27ad: Ma27ad, ma27bd: Ma27bd, ma27cd: Ma27cd, ma27id: Ma27id);
     pub fn CreateIpoptProblem(
         n: Index,
         x_L: *mut Number,

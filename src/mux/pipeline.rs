@@ -96,6 +96,8 @@ pub struct Phase {
     /// Relaxation: the iteration after which its Hessian dropped the w v curvature (after
     /// Ipopt's first inertia correction), if it did.
     pub hessian_convexified_at: Option<usize>,
+    /// Factorizations, solves and perturbed pivots of the `ldl` linear solver (null with MUMPS).
+    pub ldl: Option<crate::ipopt::ma27::Counts>,
 }
 
 /// Options for every Ipopt run.
@@ -228,6 +230,7 @@ pub fn solve_phase(
         variables: b.nlp.scale.len(),
         constraints: b.nlp.gl.len(),
         hessian_convexified_at: b.nlp.convexified_at,
+        ldl: sol.ldl,
     };
     if !opts.quiet {
         eprintln!(
@@ -499,6 +502,7 @@ pub fn pipeline(
         variables: 0,
         constraints: 0,
         hessian_convexified_at: None,
+        ldl: None,
     });
     // start the schedule solve from the relaxed trajectory with inactive controls zeroed
     let mut start2 = relaxed.clone();

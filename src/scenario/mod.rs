@@ -143,9 +143,51 @@ pub struct SolverSpec {
     pub time_limit: Option<f64>,
     /// Hessian of the relaxation: `auto` (default) or `exact`.
     pub relax_hessian: Option<RelaxHessian>,
+    /// Linear solver for Ipopt's KKT systems: `auto` (default), `ldl` or `mumps`.
+    pub linear_solver: Option<LinearSolver>,
     /// Raw Ipopt options (string, integer or float values).
     #[serde(default)]
     pub ipopt: BTreeMap<String, toml::Value>,
+}
+
+/// `[solver] linear_solver`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LinearSolver {
+    /// `ldl` up to [`LinearSolver::LDL_MAX_PLANTS`] plants, `mumps` beyond.
+    #[default]
+    Auto,
+    /// Our sparse LDL^T with pivots fixed in advance (`crate::ldl`), through Ipopt's MA27 hook.
+    Ldl,
+    /// Debian's MUMPS, Ipopt's built-in solver.
+    Mumps,
+}
+
+impl LinearSolver {
+    /// `auto` picks `ldl` up to this many plants. Measured (pipeline runs, README): every
+    /// shipped scenario, every 1-4 plant template and fleets of 2, 4 and 8 satellites make the
+    /// same (or fewer) Ipopt iterations with `ldl`, 1.3-6x faster; the fleet of 16 satellites
+    /// makes 124 relaxation iterations with it against 17 with MUMPS (both agree to iteration
+    /// 16, then the two factorizations see the inertia of a nearly singular matrix differently).
+    pub const LDL_MAX_PLANTS: usize = 8;
+
+    /// The solver actually used for an ensemble of `plants` plants.
+    pub fn resolve(self, plants: usize) -> LinearSolver {
+        match self {
+            LinearSolver::Auto if plants <= Self::LDL_MAX_PLANTS => LinearSolver::Ldl,
+            LinearSolver::Auto => LinearSolver::Mumps,
+            other => other,
+        }
+    }
+
+    /// snake_case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            LinearSolver::Auto => "auto",
+            LinearSolver::Ldl => "ldl",
+            LinearSolver::Mumps => "mumps",
+        }
+    }
 }
 
 /// `[solver] relax_hessian`.
@@ -1062,5 +1104,20 @@ bounds = { tau = 0.05, pi = 0.1 }
         let t = OK.replace("steps = 10", "steps = 10\nstepz = 3");
         let e = parse(&t, Path::new("t.toml")).unwrap_err().0;
         assert!(e.contains("stepz") && e.contains("line"), "{e}");
+    }
+}
+
+#[cfg(test)]
+mod linear_solver_tests {
+    use super::LinearSolver;
+
+    #[test]
+    fn auto_is_ldl_for_small_fleets_and_mumps_beyond() {
+        let m = LinearSolver::LDL_MAX_PLANTS;
+        assert_eq!(LinearSolver::Auto.resolve(1), LinearSolver::Ldl);
+        assert_eq!(LinearSolver::Auto.resolve(m), LinearSolver::Ldl);
+        assert_eq!(LinearSolver::Auto.resolve(m + 1), LinearSolver::Mumps);
+        assert_eq!(LinearSolver::Ldl.resolve(16), LinearSolver::Ldl);
+        assert_eq!(LinearSolver::Mumps.resolve(1), LinearSolver::Mumps);
     }
 }

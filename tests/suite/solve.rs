@@ -293,3 +293,50 @@ fn degenerate_three_body_relaxation_converges_without_mumps_scaling() {
     let it = ph["iterations"].as_u64().unwrap();
     assert!(it <= 100, "{it} relaxation iterations");
 }
+
+/// The default linear solver for a small fleet is ours (ldl); MUMPS, chosen in the scenario,
+/// walks the same iterates: same iterations per phase, same costs, same schedule.
+#[test]
+fn ldl_and_mumps_take_the_same_path_on_the_shipped_scenarios() {
+    let t = Tmp::new("ldl-mumps");
+    for name in ["quick_satellites.toml", "two_linear_terminal.toml"] {
+        let text = std::fs::read_to_string(scenario(name)).unwrap();
+        let mumps = t.path(&format!("mumps_{name}"));
+        std::fs::write(&mumps, format!("{text}\n[solver]\nlinear_solver = \"mumps\"\n")).unwrap();
+        let a = solve(&scenario(name), &t.path("ldl"), &["--json", "--quiet"]);
+        let b = solve(&mumps, &t.path("mumps"), &["--json", "--quiet"]);
+        assert_eq!((code(&a), code(&b)), (0, 0), "{}{}", stderr(&a), stderr(&b));
+        let (a, b) = (json(&a), json(&b));
+        assert_eq!(
+            (a["linear_solver"].as_str(), b["linear_solver"].as_str()),
+            (Some("ldl"), Some("mumps"))
+        );
+        let (pa, pb) = (a["phases"].as_array().unwrap(), b["phases"].as_array().unwrap());
+        assert_eq!(pa.len(), pb.len(), "{name}");
+        for (x, y) in pa.iter().zip(pb) {
+            assert_eq!(x["iterations"], y["iterations"], "{name} {}", x["name"]);
+            let (ox, oy) = (x["objective"].as_f64().unwrap(), y["objective"].as_f64().unwrap());
+            assert!(
+                (ox - oy).abs() <= 1e-7 * oy.abs().max(1e-12),
+                "{name} {}: {ox} vs {oy}",
+                x["name"]
+            );
+            assert!(y["ldl"].is_null());
+            if x["ipopt_status"].as_str().unwrap_or("").is_empty() {
+                continue;
+            }
+            // one factorization per iteration at least, each solved with at least once, and no
+            // pivot moved: the inertia Ipopt was told is exact
+            let c = &x["ldl"];
+            let it = x["iterations"].as_u64().unwrap();
+            assert!(c["factorizations"].as_u64().unwrap() >= it, "{name}: {c}");
+            assert!(
+                c["solves"].as_u64().unwrap() >= c["factorizations"].as_u64().unwrap(),
+                "{name}: {c}"
+            );
+            assert_eq!(c["perturbed_pivots"], 0, "{name}: {c}");
+        }
+        assert_eq!(a["switches"], b["switches"], "{name}");
+        assert_eq!(a["verify"]["verdict"], "pass");
+    }
+}

@@ -124,9 +124,14 @@ fn ipopt_log_keeps_every_phase_and_replaces_an_old_file() {
     assert_eq!(heads, solved);
     assert_eq!(text.matches("Number of Iterations....").count(), solved.len());
     assert!(!t.path("ipopt.log.part").exists());
-    // at level 7 every MUMPS factorization has its line: at least one per iteration
+    // at level 7 every MUMPS factorization has its line: at least one per iteration (MUMPS
+    // chosen explicitly: the default linear solver for two plants is ldl, which counts its
+    // factorizations in the JSON instead)
+    let text = std::fs::read_to_string(scenario("quick_satellites.toml")).unwrap();
+    let mumps = t.path("quick_mumps.toml");
+    std::fs::write(&mumps, format!("{text}\n[solver]\nlinear_solver = \"mumps\"\n")).unwrap();
     let o = solve(
-        &scenario("quick_satellites.toml"),
+        &mumps,
         &t.path("out"),
         &[
             "--quiet",
