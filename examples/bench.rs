@@ -333,13 +333,15 @@ fn main() {
         cases.clear();
     }
     println!(
-        "| scenario | phase | iterations | inertia corr. | factorizations | solves | wall [s] | ms/iter | us/iter/step | callbacks | run wall [s] | peak RSS [MiB] | status | gap |"
+        "| scenario | phase | KKT solver | iterations | inertia corr. | factorizations | solves | wall [s] | ms/iter | us/iter/step | callbacks | run wall [s] | peak RSS [MiB] | status | gap |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (name, p, extra) in &cases {
         let (code, v, rss, wall) = run(&bin, p, &dir.join("out"), extra);
         // the --methods runs take minutes; they are not repeated for the counts
-        let counts = if extra.is_empty() {
+        let ldl = v["linear_solver"] == "ldl";
+        // ldl counts its own calls in the JSON; MUMPS' are read from a second run's log
+        let counts = if extra.is_empty() && !ldl {
             count_mumps_calls(&bin, p, &dir.join("out"))
         } else {
             Default::default()
@@ -352,12 +354,16 @@ fn main() {
             let per = if it > 0.0 { w / it } else { f64::NAN };
             let pname = ph["name"].as_str().unwrap_or("");
             let (fac, sol) = match counts.get(pname) {
+                _ if ph["ldl"].is_object() => {
+                    (ph["ldl"]["factorizations"].to_string(), ph["ldl"]["solves"].to_string())
+                }
                 Some((f, s)) => (f.to_string(), s.to_string()),
                 None if it > 0.0 => ("-".to_string(), "-".to_string()),
                 None => ("0".to_string(), "0".to_string()),
             };
             println!(
-                "| {name} | {pname} | {} | {} | {fac} | {sol} | {:.3} | {} | {} | {} | {:.2} | {:.0} | {} (exit {code}) | {} |",
+                "| {name} | {pname} | {} | {} | {} | {fac} | {sol} | {:.3} | {} | {} | {} | {:.2} | {:.0} | {} (exit {code}) | {} |",
+                v["linear_solver"].as_str().unwrap_or("?"),
                 it,
                 ph["regularized_iterations"],
                 w,
@@ -383,19 +389,20 @@ fn main() {
             );
         }
         println!(
-            "| {name} | verify | | | | | {:.3} | | | | | | {} (objective {}, multiplex_violation {}) | |",
+            "| {name} | verify | | | | | | {:.3} | | | | | | {} (objective {}, multiplex_violation {}) | |",
             v["verify"]["wall_seconds"].as_f64().unwrap_or(f64::NAN),
             v["verify"]["verdict"].as_str().unwrap_or("-"),
             sci(&v["objective"], 6),
             sci(&v["multiplex_violation"], 1),
         );
     }
-    println!("\nFloor: Ipopt 3.11 + MUMPS through this binding, banded double integrators (exact derivatives)\n");
-    println!("| variables/step | N | iterations | wall [s] | us/iter/step | ordering |");
+    println!("\nFloor: Ipopt 3.11 through this binding, banded double integrators (exact derivatives)\n");
+    println!("| variables/step | N | iterations | wall [s] | us/iter/step | linear solver |");
     println!("|---|---|---|---|---|---|");
     for b in [1usize, 3] {
         for &n in ns {
-            for order in [6i64, 4] {
+            // 6 = MUMPS with QAMD, 4 = MUMPS with PORD, 0 = ldl
+            for order in [6i64, 4, 0] {
                 if order == 4 && n < 100000 {
                     continue;
                 }
@@ -406,10 +413,12 @@ fn main() {
                 };
                 let x0 = vec![0.0; f.n()];
                 let t0 = Instant::now();
-                let opts = vec![
-                    ("mumps_pivot_order".to_string(), OptValue::Int(order)),
-                    ("tol".into(), OptValue::Num(1e-8)),
-                ];
+                let mut opts = vec![("tol".to_string(), OptValue::Num(1e-8))];
+                opts.push(if order == 0 {
+                    ("linear_solver".into(), OptValue::Str(ipopt::LDL.into()))
+                } else {
+                    ("mumps_pivot_order".into(), OptValue::Int(order))
+                });
                 let s = ipopt::solve(&mut f, &x0, &opts, &ipopt::LogTarget::default()).unwrap();
                 let w = t0.elapsed().as_secs_f64();
                 println!(
@@ -417,7 +426,11 @@ fn main() {
                     3 * b,
                     s.iterations.max(1),
                     w / s.iterations.max(1) as f64 / n as f64 * 1e6,
-                    if order == 6 { "QAMD" } else { "PORD" }
+                    match order {
+                        6 => "MUMPS, QAMD",
+                        4 => "MUMPS, PORD",
+                        _ => "ldl",
+                    }
                 );
             }
         }

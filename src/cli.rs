@@ -149,7 +149,7 @@ pub struct SolveArgs {
     /// Keep Ipopt's full output (every phase, each under a header line) in this file; replaced if it exists.
     #[arg(long)]
     pub ipopt_log: Option<PathBuf>,
-    /// Detail of the --ipopt-log file: Ipopt's print level, 1-12 (7 adds one line per MUMPS
+    /// Detail of the --ipopt-log file: Ipopt's print level, 1-12 (7 adds, with MUMPS, one line per MUMPS
     /// analysis, factorization and solve).
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(i32).range(1..=12))]
     pub ipopt_log_level: i32,

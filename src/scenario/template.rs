@@ -21,7 +21,8 @@ pub fn template(model: &str, plants: usize) -> Result<String, String> {
              # tol = 1e-8\n\
              # time_limit = 600.0\n\
              # relax_hessian = \"auto\" # or \"exact\" (README: How it works)\n\
-             # [solver.ipopt]     # any Ipopt option, e.g.\n\
+             # linear_solver = \"auto\" # ldl up to 8 plants, mumps beyond; or \"ldl\", \"mumps\"\n\
+             # [solver.ipopt]     # any Ipopt option, e.g. with linear_solver = \"mumps\":\n\
              # mumps_scaling = 1  # faster where the relaxation corrects the inertia often (README: Degenerate relaxations)\n"
         )
     };

@@ -57,6 +57,11 @@ fn scenario_corpus() {
             vec!["relax_hessian", "line", "`auto` or `exact`"],
         ),
         (
+            "linear_solver",
+            format!("{b}\n[solver]\nlinear_solver = \"pardiso\"\n"),
+            vec!["linear_solver", "line", "`auto`, `ldl`, `mumps`"],
+        ),
+        (
             "ipopt_unknown_option",
             format!("{b}\n[solver.ipopt]\nno_such_option = 3\n"),
             vec!["`solver.ipopt.no_such_option` = 3", "line 26", "not a valid option"],
