@@ -646,7 +646,14 @@ mod tests {
     #[test]
     fn closed_form_derivatives_equal_dual_numbers() {
         use crate::ipopt::Nlp;
-        for s in ["quick_satellites.toml", "quick_uw.toml"] {
+        // satellites and vehicles: closed-form state derivatives; all four: the closed-form
+        // control cost and relaxed w v entries
+        for s in [
+            "quick_satellites.toml",
+            "quick_uw.toml",
+            "two_rigid_bodies.toml",
+            "two_linear_terminal.toml",
+        ] {
             let mut ens = scen(s);
             ens.n = 6;
             let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();

@@ -177,6 +177,83 @@ pub fn z_map<T: Scalar>(u: &[T], nus: &[usize], m: usize) -> [T; 2] {
     z
 }
 
+/// B (nx x nu, row-major) of a model whose control enters as B u with B constant, from dual
+/// numbers at the zero state (B does not depend on the state, so any finite one gives it);
+/// None for a model without that property or if the evaluation is not finite.
+fn input_matrix(md: &Model, h: f64) -> Option<Vec<f64>> {
+    if !md.constant_input_matrix() {
+        return None;
+    }
+    let (nx, nu) = (md.nx(), md.nu());
+    let xd = vec![Dual64::from_re(0.0); nx];
+    let mut b = vec![0.0; nx * nu];
+    for k in 0..nu {
+        let mut u = vec![Dual64::from_re(0.0); nu];
+        u[k].eps = 1.0;
+        let mut f = vec![Dual64::from_re(0.0); nx];
+        md.step(h, &xd, &u, &mut f);
+        for r in 0..nx {
+            b[r * nu + k] = f[r].eps;
+        }
+    }
+    b.iter().all(|v| v.is_finite()).then_some(b)
+}
+
+/// The weighted second derivative d2 (sum_r weights_r out_r) / dy_a dy_b in closed form, for the
+/// pairs whose form is fixed by the formulation: the control cost sum r u^2 / 2 (and its relaxed
+/// w sum r v^2 / 2), and the relaxed dynamics' (v_k, w) pairs, -sum_r weights_r B_rk (u = w v
+/// enters as B u). None for every other pair (hyper-dual numbers then).
+fn closed_pair(
+    kind: &Kind,
+    models: &[Model],
+    b_in: Option<&[f64]>,
+    y: &[f64],
+    weights: &[f64],
+    a: usize,
+    b: usize,
+) -> Option<f64> {
+    let (a, b) = (a.min(b), a.max(b));
+    match kind {
+        Kind::Cost { weights: r, ctrl } => {
+            let nu = r.len();
+            let w0 = weights[0];
+            Some(match ctrl {
+                CtrlMap::Direct => {
+                    if a == b {
+                        w0 * r[a]
+                    } else {
+                        0.0
+                    }
+                }
+                CtrlMap::Relaxed => {
+                    if a == b && a < nu {
+                        w0 * r[a] * y[nu]
+                    } else if b == nu && a < nu {
+                        w0 * r[a] * y[a]
+                    } else {
+                        0.0
+                    }
+                }
+            })
+        }
+        Kind::Dynamics {
+            plant,
+            ctrl: CtrlMap::Relaxed,
+        } => {
+            let md = &models[*plant];
+            let (nx, nu) = (md.nx(), md.nu());
+            let bm = b_in?;
+            if b == nx + nu && (nx..nx + nu).contains(&a) {
+                let k = a - nx;
+                Some(-(0..nx).map(|r| weights[r] * bm[r * nu + k]).sum::<f64>())
+            } else {
+                None
+            }
+        }
+        _ => None,
+    }
+}
+
 impl Kind {
     fn eval<T: Scalar>(&self, models: &[Model], h: f64, y: &[T], out: &mut [T]) {
         match self {
@@ -380,6 +457,9 @@ pub struct ElementNlp {
     pub convexify_on_inertia: bool,
     /// Iteration after which the w v curvature was dropped, if it was.
     pub convexified_at: Option<usize>,
+    /// Input matrix B (nx x nu, row-major) of each plant: every model's control enters as B u
+    /// with B constant ([`Model::constant_input_matrix`]).
+    input_b: Vec<Option<Vec<f64>>>,
 }
 
 /// Builder for [`ElementNlp`].
@@ -495,6 +575,7 @@ impl Builder {
                 wv_pair,
             });
         }
+        let input_b = self.models.iter().map(|md| input_matrix(md, self.h)).collect();
         ElementNlp {
             models: self.models,
             h: self.h,
@@ -514,6 +595,7 @@ impl Builder {
             on_iter: None,
             convexify_on_inertia: false,
             convexified_at: None,
+            input_b,
         }
     }
 }
@@ -600,6 +682,41 @@ impl ElementNlp {
                     }
                     nc = kept;
                 }
+            }
+            if let (
+                true,
+                true,
+                Kind::Dynamics {
+                    plant,
+                    ctrl: CtrlMap::Relaxed,
+                },
+            ) = (nonlinear, self.closed_form, &e.kind)
+                && let Some(bm) = self.input_b[*plant].as_deref()
+            {
+                // relaxed control columns in closed form: u = w v enters as B u, so
+                // d(x_{t+1} - f)/dv_k = -B_k w and d/dw = -B v
+                let md = &self.models[*plant];
+                let (nx, nu) = (md.nx(), md.nu());
+                let w = y[nx + nu];
+                for &k in cols[..nc].iter().filter(|&&k| (nx..=nx + nu).contains(&k)) {
+                    let sk = self.scale[e.vars[k]];
+                    for r in 0..nx {
+                        let d = if k < nx + nu {
+                            bm[r * nu + (k - nx)] * w
+                        } else {
+                            (0..nu).map(|j| bm[r * nu + j] * y[nx + j]).sum()
+                        };
+                        v[e.jac_slot[r * nv + k]] -= d * sk * e.row_scale[r];
+                    }
+                }
+                let mut kept = 0;
+                for i in 0..nc {
+                    if !(nx..=nx + nu).contains(&cols[i]) {
+                        cols[kept] = cols[i];
+                        kept += 1;
+                    }
+                }
+                nc = kept;
             }
             if nc == 0 {
                 continue;
@@ -743,11 +860,19 @@ impl ipopt::Nlp for ElementNlp {
             let mut yd = [HyperDual64::from_re(0.0); MAXV];
             // hyper-duals only for the pairs evaluated here that the closed form does not cover
             // (the relaxed w v, unless they are left out)
-            if e.hpairs
-                .iter()
-                .zip(&e.wv_pair)
-                .any(|(&(a, b), &wv)| !(convex && wv) && (a >= nxc || b >= nxc))
-            {
+            let b_in = match &e.kind {
+                Kind::Dynamics {
+                    plant,
+                    ctrl: CtrlMap::Relaxed,
+                } if self.closed_form => self.input_b[*plant].as_deref(),
+                _ => None,
+            };
+            let closed_kind = self.closed_form && (matches!(e.kind, Kind::Cost { .. }) || b_in.is_some());
+            if e.hpairs.iter().zip(&e.wv_pair).any(|(&(a, b), &wv)| {
+                !(convex && wv)
+                    && (a >= nxc || b >= nxc)
+                    && !(closed_kind && (wv || matches!(e.kind, Kind::Cost { .. })))
+            }) {
                 for j in 0..nv {
                     yd[j] = HyperDual64::from_re(y[j]);
                 }
@@ -756,9 +881,16 @@ impl ipopt::Nlp for ElementNlp {
                 if convex && e.wv_pair[slot] {
                     continue;
                 }
+                let sab = self.scale[e.vars[a]] * self.scale[e.vars[b]];
                 if a < nxc && b < nxc {
                     // closed form: d2 (x_{t+1} - f) = -d2 f
-                    v[e.hess_slot[slot]] -= hx[a * nxc + b] * self.scale[e.vars[a]] * self.scale[e.vars[b]];
+                    v[e.hess_slot[slot]] -= hx[a * nxc + b] * sab;
+                    continue;
+                }
+                if let Some(d2) =
+                    closed_pair(&e.kind, &self.models, b_in, &y[..nv], weights, a, b).filter(|_| self.closed_form)
+                {
+                    v[e.hess_slot[slot]] += d2 * sab;
                     continue;
                 }
                 yd[a].eps1 = self.scale[e.vars[a]];
