@@ -389,12 +389,20 @@ impl Kkt {
         w.scale.clear();
         w.scale.resize(nb, 0.0);
         let scale = &mut w.scale;
+        // (values are finite here: plain comparisons, not f64::max and its NaN rules)
         for e in 0..nb {
+            let mut se = scale[e];
             for a in &s.asm[s.asm_p[e]..s.asm_p[e + 1]] {
                 let v = vals[a.t as usize].abs();
-                scale[e] = scale[e].max(v);
-                scale[a.j as usize] = scale[a.j as usize].max(v);
+                if v > se {
+                    se = v;
+                }
+                let sj = &mut scale[a.j as usize];
+                if v > *sj {
+                    *sj = v;
+                }
             }
+            scale[e] = scale[e].max(se);
         }
         let nl = s.lp[nb];
         self.li.resize(nl, 0);
