@@ -54,8 +54,6 @@ struct Symbolic {
     nb: usize,
     /// per block, in elimination order: its scalar rows (second is NONE for a 1x1 block)
     scal: Vec<[u32; 2]>,
-    /// per block: expected sign of each pivot row (+1 primal, -1 multiplier)
-    sign: Vec<[f64; 2]>,
     parent: Vec<u32>,
     lp: Vec<usize>,
     asm_p: Vec<usize>,
@@ -77,12 +75,14 @@ pub struct Stats {
 pub struct Kkt {
     n: usize,
     n_primal: usize,
+    /// number of triplets
+    nnz: usize,
+    /// the pattern, kept until the first factorization has analysed it
     rows: Vec<u32>,
     cols: Vec<u32>,
     sym: Option<Symbolic>,
     li: Vec<u32>,
     lx: Vec<B>,
-    d: Vec<B>,
     dinv: Vec<B>,
     stats: Stats,
     /// workspaces kept between calls (Ipopt factors and solves the same pattern many times)
@@ -120,12 +120,12 @@ impl Kkt {
         Ok(Kkt {
             n,
             n_primal: n_primal.min(n),
+            nnz: rows.len(),
             rows,
             cols,
             sym: None,
             li: Vec::new(),
             lx: Vec::new(),
-            d: Vec::new(),
             dinv: Vec::new(),
             stats: Stats::default(),
             work: Work::default(),
@@ -145,7 +145,7 @@ impl Kkt {
     /// Factor the matrix with values `vals` (one per triplet). The first call also pairs, orders
     /// and lays out the factor, using these values to choose the pairs.
     pub fn factor(&mut self, vals: &[f64]) -> Result<Stats, Failure> {
-        if vals.len() != self.rows.len() {
+        if vals.len() != self.nnz {
             return Err(Failure::OutOfRange);
         }
         if !vals.iter().all(|v| v.is_finite()) {
@@ -153,6 +153,9 @@ impl Kkt {
         }
         if self.sym.is_none() {
             self.sym = Some(self.analyse(vals));
+            // the assembly lists hold all the numeric phase needs from the pattern
+            self.rows = Vec::new();
+            self.cols = Vec::new();
         }
         self.numeric(vals)
     }
@@ -366,14 +369,9 @@ impl Kkt {
             at[k] += 1;
         }
         let scal: Vec<[u32; 2]> = perm.iter().map(|&b| scal0[b]).collect();
-        let sign = scal
-            .iter()
-            .map(|s| s.map(|i| if i != NONE && (i as usize) >= np { -1.0 } else { 1.0 }))
-            .collect();
         Symbolic {
             nb,
             scal,
-            sign,
             parent,
             lp,
             asm_p,
@@ -407,7 +405,6 @@ impl Kkt {
         let nl = s.lp[nb];
         self.li.resize(nl, 0);
         self.lx.resize(nl, [0.0; 4]);
-        self.d.resize(nb, [0.0; 4]);
         self.dinv.resize(nb, [0.0; 4]);
         w.lnz.clear();
         w.lnz.resize(nb, 0);
@@ -478,22 +475,24 @@ impl Kkt {
                 lnz[j] += 1;
             }
             let tol = 1e-12 * if scale[k] > 0.0 { scale[k] } else { 1.0 };
-            let sg = s.sign[k];
             let (dinv, neg, pert) = if s.scal[k][1] == NONE {
                 let mut d = dk[0];
                 let pert = d.abs() < tol;
                 if pert {
-                    d = sg[0] * tol;
+                    // the sign its row calls for: + for a primal row, - for a multiplier row
+                    d = if (s.scal[k][0] as usize) < self.n_primal {
+                        tol
+                    } else {
+                        -tol
+                    };
                 }
-                dk[0] = d;
                 ([1.0 / d, 0.0, 0.0, 0.0], usize::from(d < 0.0), pert)
             } else {
-                invert2(&mut dk, tol)
+                invert2(&dk, tol)
             };
             if !dinv.iter().all(|x| x.is_finite()) {
                 return Err(Failure::NotFinite);
             }
-            self.d[k] = dk;
             self.dinv[k] = dinv;
             stats.negative += neg;
             stats.perturbed += usize::from(pert);
@@ -551,7 +550,7 @@ impl Kkt {
 /// max(|ac|, b^2)); then an eigenvalue below `tol` in magnitude is moved to `tol` (the larger to
 /// +tol, the smaller to -tol), the inertia (1, 1) a primal/multiplier pair has when nonsingular.
 /// Returns the inverse, the number of negative eigenvalues and whether it was perturbed.
-fn invert2(d: &mut B, tol: f64) -> (B, usize, bool) {
+fn invert2(d: &B, tol: f64) -> (B, usize, bool) {
     let (a, b, c) = (d[0], 0.5 * (d[1] + d[2]), d[3]);
     let det = a * c - b * b;
     if det.abs() > 1e-14 * (a * c).abs().max(b * b) {
@@ -583,12 +582,6 @@ fn invert2(d: &mut B, tol: f64) -> (B, usize, bool) {
         cs * sn * (i1 - i2),
         cs * sn * (i1 - i2),
         sn * sn * i1 + cs * cs * i2,
-    ];
-    *d = [
-        cs * cs * l1 + sn * sn * l2,
-        cs * sn * (l1 - l2),
-        cs * sn * (l1 - l2),
-        sn * sn * l1 + cs * cs * l2,
     ];
     (inv, usize::from(l1 < 0.0) + usize::from(l2 < 0.0), true)
 }

@@ -370,7 +370,15 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
         ("hessian_constant".into(), OptValue::Str("yes".into())),
         ("max_iter".into(), OptValue::Int(500)),
         ("mu_strategy".into(), OptValue::Str("adaptive".into())),
-        ("mumps_pivot_order".into(), OptValue::Int(7)),
+        // the scenario's linear solver: a PASS never depends on it (the residuals are
+        // recomputed from the multipliers found, however they were found). Measured: the same
+        // certificate C residuals with both (paper satellites 2.9e-10 / 3.5e-10, vehicles and
+        // rigid bodies equal to 4 digits, satellite pair N = 100,000 7.807e-10 with both), the
+        // fit 1.3-2x faster with ldl (N = 100,000: 31.1 -> 17.9 s)
+        match ens.solver.linear_solver.unwrap_or_default().resolve(ens.plants.len()) {
+            crate::scenario::LinearSolver::Ldl => ("linear_solver".into(), OptValue::Str(ipopt::LDL.into())),
+            _ => ("mumps_pivot_order".into(), OptValue::Int(7)),
+        },
     ];
     let sol = ipopt::solve(&mut lsq, &y0, &opts, &ipopt::LogTarget::default());
     let (status, y) = match sol {
