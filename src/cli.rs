@@ -127,6 +127,10 @@ pub struct SolveArgs {
     /// Method: pipeline (default), relax, schedule, zstate, mpcc. Overrides [solver].method.
     #[arg(long)]
     pub method: Option<String>,
+    /// Pipeline without the switching-improvement phase (the paper's relax -> round ->
+    /// schedule). Overrides [solver].improve.
+    #[arg(long)]
+    pub no_improve: bool,
     /// One JSON object on stdout.
     #[arg(long)]
     pub json: bool,
@@ -406,6 +410,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             label: String::new(),
         },
         quiet: a.quiet,
+        improve: !a.no_improve && ens.solver.improve.unwrap_or(true),
     };
     let warm = match &a.warm_start {
         Some(p) => Some(csvio::read(p, &ens)?.0),
@@ -785,6 +790,9 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
                 }
                 if a.no_verify {
                     cmd.arg("--no-verify");
+                }
+                if a.no_improve {
+                    cmd.arg("--no-improve");
                 }
                 if a.plot {
                     cmd.arg("--plot");

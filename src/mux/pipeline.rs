@@ -109,6 +109,8 @@ pub struct RunOptions {
     pub log: ipopt::LogTarget,
     /// No progress on stderr.
     pub quiet: bool,
+    /// Pipeline: switching improvement after the fixed-schedule solve.
+    pub improve: bool,
 }
 
 /// Up to this many plants MUMPS runs with the settings chosen for small fleets (QAMD ordering;
@@ -453,7 +455,8 @@ pub fn schedule(
     Ok((traj, status, adj, changed))
 }
 
-/// Default pipeline: relax -> round -> schedule -> improve.
+/// Default pipeline: relax -> round -> schedule -> improve (the last unless `opts.improve` is
+/// false).
 pub fn pipeline(
     ens: &Ensemble,
     start: Option<&Trajectory>,
@@ -521,7 +524,7 @@ pub fn pipeline(
             }
         }
     }
-    let (traj, status, adj, changed) = schedule(ens, mask, &start2, opts, true, lb, &mut phases)?;
+    let (traj, status, adj, changed) = schedule(ens, mask, &start2, opts, opts.improve, lb, &mut phases)?;
     Ok(MethodResult {
         traj,
         status,

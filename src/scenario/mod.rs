@@ -145,6 +145,9 @@ pub struct SolverSpec {
     pub relax_hessian: Option<RelaxHessian>,
     /// Linear solver for Ipopt's KKT systems: `auto` (default), `ldl` or `mumps`.
     pub linear_solver: Option<LinearSolver>,
+    /// Pipeline: run the switching-improvement phase after the fixed-schedule solve (default
+    /// true); false gives the paper's relax -> round -> schedule.
+    pub improve: Option<bool>,
     /// Raw Ipopt options (string, integer or float values).
     #[serde(default)]
     pub ipopt: BTreeMap<String, toml::Value>,

@@ -22,6 +22,7 @@ pub fn template(model: &str, plants: usize) -> Result<String, String> {
              # time_limit = 600.0\n\
              # relax_hessian = \"auto\" # or \"exact\" (README: How it works)\n\
              # linear_solver = \"auto\" # ldl up to 8 plants, mumps beyond; or \"ldl\", \"mumps\"\n\
+             # improve = true     # false: the paper's relax -> round -> schedule, no improvement phase\n\
              # [solver.ipopt]     # any Ipopt option, e.g. with linear_solver = \"mumps\":\n\
              # mumps_scaling = 1  # faster where the relaxation corrects the inertia often (README: Degenerate relaxations)\n"
         )

@@ -340,3 +340,33 @@ fn ldl_and_mumps_take_the_same_path_on_the_shipped_scenarios() {
         assert_eq!(a["verify"]["verdict"], "pass");
     }
 }
+
+/// `--no-improve` and `[solver] improve = false` give the paper's three phases: relax, round,
+/// schedule; the default adds the improvement rounds.
+#[test]
+fn no_improve_runs_relax_round_schedule_only() {
+    let t = Tmp::new("no-improve");
+    let names = |o: &std::process::Output| -> Vec<String> {
+        assert_eq!(code(o), 0, "{}", stderr(o));
+        json(o)["phases"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p["name"].as_str().unwrap().to_string())
+            .collect()
+    };
+    let s = scenario("quick_satellites.toml");
+    let default = names(&solve(&s, &t.path("a"), &["--json", "--quiet", "--no-verify"]));
+    assert!(default.iter().any(|n| n.starts_with("improve-")), "{default:?}");
+    let flag = names(&solve(
+        &s,
+        &t.path("b"),
+        &["--json", "--quiet", "--no-verify", "--no-improve"],
+    ));
+    assert_eq!(flag, ["relax", "round-sur", "schedule"]);
+    let text = std::fs::read_to_string(&s).unwrap();
+    let keyed = t.path("keyed.toml");
+    std::fs::write(&keyed, format!("{text}\n[solver]\nimprove = false\n")).unwrap();
+    let key = names(&solve(&keyed, &t.path("c"), &["--json", "--quiet", "--no-verify"]));
+    assert_eq!(key, flag);
+}
