@@ -177,6 +177,18 @@ pub fn z_map<T: Scalar>(u: &[T], nus: &[usize], m: usize) -> [T; 2] {
     z
 }
 
+/// Keep the entries of `cols` that pass `keep`, in order, at its front; returns how many.
+fn retain(cols: &mut [usize], keep: impl Fn(usize) -> bool) -> usize {
+    let mut kept = 0;
+    for i in 0..cols.len() {
+        if keep(cols[i]) {
+            cols[kept] = cols[i];
+            kept += 1;
+        }
+    }
+    kept
+}
+
 /// B (nx x nu, row-major) of a model whose control enters as B u with B constant, from dual
 /// numbers at the zero state (B does not depend on the state, so any finite one gives it);
 /// None for a model without that property or if the evaluation is not finite.
@@ -673,14 +685,7 @@ impl ElementNlp {
                             v[e.jac_slot[r * nv + k]] -= jx[r * nx + k] * sk * e.row_scale[r];
                         }
                     }
-                    let mut kept = 0;
-                    for i in 0..nc {
-                        if cols[i] >= nx {
-                            cols[kept] = cols[i];
-                            kept += 1;
-                        }
-                    }
-                    nc = kept;
+                    nc = retain(&mut cols[..nc], |k| k >= nx);
                 }
             }
             if let (
@@ -709,14 +714,7 @@ impl ElementNlp {
                         v[e.jac_slot[r * nv + k]] -= d * sk * e.row_scale[r];
                     }
                 }
-                let mut kept = 0;
-                for i in 0..nc {
-                    if !(nx..=nx + nu).contains(&cols[i]) {
-                        cols[kept] = cols[i];
-                        kept += 1;
-                    }
-                }
-                nc = kept;
+                nc = retain(&mut cols[..nc], |k| !(nx..=nx + nu).contains(&k));
             }
             if nc == 0 {
                 continue;
