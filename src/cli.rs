@@ -6,7 +6,7 @@ use crate::mux::build::initial_guess;
 use crate::mux::pipeline::{self, INTERRUPTED, MethodResult, RoundOptions, RunOptions, SolveStatus};
 use crate::mux::rounding::CiaLimits;
 use crate::output::{self, csvio};
-use crate::scenario::{self, Ensemble, InputError, LinearSolver};
+use crate::scenario::{self, Ensemble, InputError};
 use crate::verify;
 use clap::{Parser, Subcommand};
 use serde_json::{Value, json};
@@ -291,12 +291,12 @@ fn ipopt_options(ens: &Ensemble, time_limit: Option<f64>) -> Result<Vec<(String,
         ("max_iter".into(), OptValue::Int(s.max_iter.unwrap_or(3000))),
         ("mu_strategy".into(), OptValue::Str("adaptive".into())),
     ];
-    match s.linear_solver.unwrap_or_default().resolve(ens.plants.len()) {
-        LinearSolver::Ldl => o.push(("linear_solver".into(), OptValue::Str(crate::ipopt::LDL.into()))),
+    match s.uses_ldl(ens.plants.len()) {
+        true => o.push(("linear_solver".into(), OptValue::Str(crate::ipopt::LDL.into()))),
         // MUMPS ordering, chosen from measurements (README, benchmark): QAMD keeps the time
         // per iteration linear in N for small fleets, where MUMPS' automatic choice grows
         // superlinearly; from 5 plants on, the automatic choice is several times faster
-        _ => o.push((
+        false => o.push((
             "mumps_pivot_order".into(),
             OptValue::Int(if ens.plants.len() <= crate::mux::pipeline::MUMPS_SMALL_FLEET {
                 6
@@ -510,7 +510,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         "scenario": ens.name,
         "scenario_file": scen_path.display().to_string(),
         "method": method,
-        "linear_solver": ens.solver.linear_solver.unwrap_or_default().resolve(ens.plants.len()).name(),
+        "linear_solver": ens.solver.linear_solver_name(ens.plants.len()),
         "status": status.name(),
         "result": if interrupted { "interrupted" } else if ok { "ok" } else { "not_ok" },
         "objective": objective,

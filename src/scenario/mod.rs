@@ -193,6 +193,30 @@ impl LinearSolver {
     }
 }
 
+impl SolverSpec {
+    /// Whether Ipopt's KKT systems go to `ldl` for an ensemble of `plants` plants: `[solver]
+    /// linear_solver` resolved, unless `[solver.ipopt] linear_solver` names Ipopt's own choice,
+    /// which then wins.
+    pub fn uses_ldl(&self, plants: usize) -> bool {
+        !self.ipopt.contains_key("linear_solver")
+            && self.linear_solver.unwrap_or_default().resolve(plants) == LinearSolver::Ldl
+    }
+
+    /// The name of the linear solver used: `ldl`, `mumps`, or what `[solver.ipopt]
+    /// linear_solver` says.
+    pub fn linear_solver_name(&self, plants: usize) -> String {
+        match self.ipopt.get("linear_solver") {
+            Some(toml::Value::String(v)) => v.clone(),
+            _ => self
+                .linear_solver
+                .unwrap_or_default()
+                .resolve(plants)
+                .name()
+                .to_string(),
+        }
+    }
+}
+
 /// `[solver] relax_hessian`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]

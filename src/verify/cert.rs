@@ -375,9 +375,10 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
         // certificate C residuals with both (paper satellites 2.9e-10 / 3.5e-10, vehicles and
         // rigid bodies equal to 4 digits, satellite pair N = 100,000 7.807e-10 with both), the
         // fit 1.3-2x faster with ldl (N = 100,000: 31.1 -> 17.9 s)
-        match ens.solver.linear_solver.unwrap_or_default().resolve(ens.plants.len()) {
-            crate::scenario::LinearSolver::Ldl => ("linear_solver".into(), OptValue::Str(ipopt::LDL.into())),
-            _ => ("mumps_pivot_order".into(), OptValue::Int(7)),
+        if ens.solver.uses_ldl(ens.plants.len()) {
+            ("linear_solver".into(), OptValue::Str(ipopt::LDL.into()))
+        } else {
+            ("mumps_pivot_order".into(), OptValue::Int(7))
         },
     ];
     let sol = ipopt::solve(&mut lsq, &y0, &opts, &ipopt::LogTarget::default());

@@ -370,3 +370,23 @@ fn no_improve_runs_relax_round_schedule_only() {
     let key = names(&solve(&keyed, &t.path("c"), &["--json", "--quiet", "--no-verify"]));
     assert_eq!(key, flag);
 }
+
+/// `[solver.ipopt] linear_solver` is Ipopt's own option: it wins over `[solver] linear_solver`,
+/// and the JSON says what was used.
+#[test]
+fn ipopt_linear_solver_option_wins_and_is_reported() {
+    let t = Tmp::new("ipopt-ls");
+    let text = std::fs::read_to_string(scenario("quick_satellites.toml")).unwrap();
+    let s = t.path("s.toml");
+    std::fs::write(
+        &s,
+        format!("{text}\n[solver]\nlinear_solver = \"ldl\"\n[solver.ipopt]\nlinear_solver = \"mumps\"\n"),
+    )
+    .unwrap();
+    let o = solve(&s, &t.path("out"), &["--json", "--quiet"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let j = json(&o);
+    assert_eq!(j["linear_solver"], "mumps");
+    assert!(j["phases"].as_array().unwrap().iter().all(|p| p["ldl"].is_null()));
+    assert_eq!(j["verify"]["verdict"], "pass");
+}
