@@ -255,12 +255,13 @@ pub fn run(cli: Cli) -> Result<u8, InputError> {
                 let e = scenario::load(s)?;
                 ipopt_options(&e, None)?;
                 eprintln!(
-                    "{}: ok ({} plants, N = {}, h = {}, m = {})",
+                    "{}: ok ({} plants, N = {}, h = {}, m = {}, linear solver {})",
                     s.display(),
                     e.plants.len(),
                     e.n,
                     e.h,
-                    e.m
+                    e.m,
+                    e.solver.linear_solver_name(e.plants.len())
                 );
             }
             Ok(0)
