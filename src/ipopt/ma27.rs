@@ -18,7 +18,7 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 const MAGIC: c_int = 0x4d55_584c;
 
 thread_local! {
-    static SLOTS: RefCell<Vec<Option<Kkt>>> = const { RefCell::new(Vec::new()) };
+    static SLOTS: RefCell<Vec<Kkt>> = const { RefCell::new(Vec::new()) };
     /// constraints of the NLP being solved on this thread: Ipopt's KKT matrix has one
     /// multiplier row per constraint, after all primal rows
     static CONSTRAINTS: Cell<usize> = const { Cell::new(0) };
@@ -109,15 +109,14 @@ extern "C" fn ma27ad(
         // SAFETY: scalars and the NZ-long index arrays come from Ipopt.
         let (n, nz) = unsafe { (*n as usize, *nz as usize) };
         let (irn, icn) = unsafe { (std::slice::from_raw_parts(irn, nz), std::slice::from_raw_parts(icn, nz)) };
-        let to0 = |v: &[c_int]| v.iter().map(|&i| (i - 1).max(0) as u32).collect::<Vec<u32>>();
-        if irn.iter().chain(icn).any(|&i| i < 1 || i as usize > n) {
-            return Err(Failure::OutOfRange);
-        }
+        // 1-based to 0-based; an index below 1 wraps to a huge value, which Kkt::new refuses
+        // like any other index outside the matrix
+        let to0 = |v: &[c_int]| v.iter().map(|&i| i.wrapping_sub(1) as u32).collect::<Vec<u32>>();
         let m = CONSTRAINTS.with(|c| c.get()).min(n);
         let kkt = Kkt::new(n, n - m, to0(irn), to0(icn))?;
         let slot = SLOTS.with(|s| {
             let mut s = s.borrow_mut();
-            s.push(Some(kkt));
+            s.push(kkt);
             s.len() - 1
         });
         // SAFETY: IKEEP(3N), NSTEPS, OPS are Ipopt's.
@@ -127,7 +126,7 @@ extern "C" fn ma27ad(
             *nsteps = 1;
             *ops = 0.0;
         }
-        Ok(nz)
+        Ok::<usize, Failure>(nz)
     }));
     match r {
         Ok(Ok(nz)) => {
@@ -163,7 +162,7 @@ extern "C" fn ma27bd(
         // SAFETY: A holds the NZ values Ipopt just wrote; IW has the 2 entries asked for.
         let vals = unsafe { std::slice::from_raw_parts(a, *nz as usize) };
         let st = SLOTS.with(|s| match s.borrow_mut().get_mut(slot) {
-            Some(Some(k)) => k.factor(vals),
+            Some(k) => k.factor(vals),
             _ => Err(Failure::OutOfRange),
         })?;
         unsafe {
@@ -211,7 +210,7 @@ extern "C" fn ma27cd(
     let r = catch_unwind(AssertUnwindSafe(|| {
         let slot = slot_of(iw)?;
         SLOTS.with(|s| match s.borrow_mut().get_mut(slot) {
-            Some(Some(k)) if k.dim() == b.len() => {
+            Some(k) if k.dim() == b.len() => {
                 k.solve(b);
                 count(|c| c.solves += 1);
                 Some(())

@@ -666,9 +666,9 @@ pub fn solve(
             // ours, served through Ipopt's MA27 entry points
             ma27::install();
             set(k, &OptValue::Str("ma27".into()));
-            // Ipopt keeps ma27_la_init_factor (default 5) times the real workspace asked for;
-            // ours asks for the matrix values only and keeps its factor itself, so 1 is exact
-            // (at N = 100,000: 256 MB less)
+            // Ipopt allocates ma27_la_init_factor (default 5) times the real workspace asked
+            // for; ours asks for the matrix values only and keeps its factor itself, so 1 is
+            // exact (the surplus was never touched: peak RSS is the same either way)
             set("ma27_la_init_factor", &OptValue::Num(1.0));
             ldl = true;
             continue;

@@ -60,7 +60,7 @@ struct Symbolic {
     asm: Vec<Entry>,
 }
 
-/// Counts from the last factorization.
+/// Counts of one factorization.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Stats {
     /// negative eigenvalues of D
@@ -84,7 +84,6 @@ pub struct Kkt {
     li: Vec<u32>,
     lx: Vec<B>,
     dinv: Vec<B>,
-    stats: Stats,
     /// workspaces kept between calls (Ipopt factors and solves the same pattern many times)
     work: Work,
 }
@@ -127,7 +126,6 @@ impl Kkt {
             li: Vec::new(),
             lx: Vec::new(),
             dinv: Vec::new(),
-            stats: Stats::default(),
             work: Work::default(),
         })
     }
@@ -135,11 +133,6 @@ impl Kkt {
     /// Dimension of the matrix.
     pub fn dim(&self) -> usize {
         self.n
-    }
-
-    /// Counts from the last factorization.
-    pub fn stats(&self) -> Stats {
-        self.stats
     }
 
     /// Factor the matrix with values `vals` (one per triplet). The first call also pairs, orders
@@ -497,7 +490,6 @@ impl Kkt {
             stats.negative += neg;
             stats.perturbed += usize::from(pert);
         }
-        self.stats = stats;
         Ok(stats)
     }
 

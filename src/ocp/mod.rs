@@ -855,9 +855,6 @@ impl ipopt::Nlp for ElementNlp {
                 Some(md) if md.state_hessian(self.h, &y[..md.nx()], weights, &mut hx) => md.nx(),
                 _ => 0,
             };
-            let mut yd = [HyperDual64::from_re(0.0); MAXV];
-            // hyper-duals only for the pairs evaluated here that the closed form does not cover
-            // (the relaxed w v, unless they are left out)
             let b_in = match &e.kind {
                 Kind::Dynamics {
                     plant,
@@ -865,16 +862,9 @@ impl ipopt::Nlp for ElementNlp {
                 } if self.closed_form => self.input_b[*plant].as_deref(),
                 _ => None,
             };
-            let closed_kind = self.closed_form && (matches!(e.kind, Kind::Cost { .. }) || b_in.is_some());
-            if e.hpairs.iter().zip(&e.wv_pair).any(|(&(a, b), &wv)| {
-                !(convex && wv)
-                    && (a >= nxc || b >= nxc)
-                    && !(closed_kind && (wv || matches!(e.kind, Kind::Cost { .. })))
-            }) {
-                for j in 0..nv {
-                    yd[j] = HyperDual64::from_re(y[j]);
-                }
-            }
+            // hyper-duals set up at the first pair no closed form covers
+            let mut yd = [HyperDual64::from_re(0.0); MAXV];
+            let mut yd_ready = false;
             for (slot, &(a, b)) in e.hpairs.iter().enumerate() {
                 if convex && e.wv_pair[slot] {
                     continue;
@@ -885,11 +875,17 @@ impl ipopt::Nlp for ElementNlp {
                     v[e.hess_slot[slot]] -= hx[a * nxc + b] * sab;
                     continue;
                 }
-                if let Some(d2) =
-                    closed_pair(&e.kind, &self.models, b_in, &y[..nv], weights, a, b).filter(|_| self.closed_form)
+                if self.closed_form
+                    && let Some(d2) = closed_pair(&e.kind, &self.models, b_in, &y[..nv], weights, a, b)
                 {
                     v[e.hess_slot[slot]] += d2 * sab;
                     continue;
+                }
+                if !yd_ready {
+                    for j in 0..nv {
+                        yd[j] = HyperDual64::from_re(y[j]);
+                    }
+                    yd_ready = true;
                 }
                 yd[a].eps1 = self.scale[e.vars[a]];
                 yd[b].eps2 = self.scale[e.vars[b]];
