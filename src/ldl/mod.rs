@@ -54,8 +54,14 @@ struct Symbolic {
     nb: usize,
     /// per block, in elimination order: its scalar rows (second is NONE for a 1x1 block)
     scal: Vec<[u32; 2]>,
-    parent: Vec<u32>,
+    /// column pointers of L (block entries of column j: `lp[j]..lp[j + 1]`, rows ascending)
     lp: Vec<usize>,
+    /// block row of each entry of L
+    li: Vec<u32>,
+    /// row patterns of L: row k has the blocks `rj[rp[k]..rp[k + 1]]`, each after its
+    /// descendants in the elimination tree (the order the up-looking updates need)
+    rp: Vec<usize>,
+    rj: Vec<u32>,
     asm_p: Vec<usize>,
     asm: Vec<Entry>,
 }
@@ -81,7 +87,6 @@ pub struct Kkt {
     rows: Vec<u32>,
     cols: Vec<u32>,
     sym: Option<Symbolic>,
-    li: Vec<u32>,
     lx: Vec<B>,
     dinv: Vec<B>,
     /// workspaces kept between calls (Ipopt factors and solves the same pattern many times)
@@ -91,10 +96,7 @@ pub struct Kkt {
 #[derive(Default)]
 struct Work {
     lnz: Vec<usize>,
-    flag: Vec<u32>,
     z: Vec<B>,
-    pattern: Vec<u32>,
-    stack: Vec<u32>,
     scale: Vec<f64>,
     x: Vec<[f64; 2]>,
 }
@@ -123,7 +125,6 @@ impl Kkt {
             rows,
             cols,
             sym: None,
-            li: Vec::new(),
             lx: Vec::new(),
             dinv: Vec::new(),
             work: Work::default(),
@@ -154,6 +155,7 @@ impl Kkt {
     }
 
     /// Pair multiplier rows with primal columns (maximum matching, largest |value| first).
+    #[inline(never)]
     fn pairs(&self, vals: &[f64]) -> Vec<u32> {
         let (n, np) = (self.n, self.n_primal);
         // candidates of each multiplier row: (primal column, |value|)
@@ -233,6 +235,7 @@ impl Kkt {
         mate
     }
 
+    #[inline(never)]
     fn analyse(&self, vals: &[f64]) -> Symbolic {
         let (n, np) = (self.n, self.n_primal);
         let mate = self.pairs(vals);
@@ -361,17 +364,53 @@ impl Kkt {
             };
             at[k] += 1;
         }
+        // row patterns: the reach of row k's entries in the elimination tree (Davis' LDL
+        // computes it during every numeric factorization; the pattern is fixed, so once here)
+        let nl = lp[nb];
+        let mut rp = vec![0usize; nb + 1];
+        let mut rj: Vec<u32> = Vec::with_capacity(nl);
+        let mut li = vec![0u32; nl];
+        let mut cnt = vec![0usize; nb];
+        let mut path: Vec<u32> = Vec::new();
+        let mut row: Vec<u32> = Vec::new();
+        flag.iter_mut().for_each(|f| *f = NONE);
+        for k in 0..nb {
+            let ku = k as u32;
+            flag[k] = ku;
+            row.clear();
+            for a in &asm[asm_p[k]..asm_p[k + 1]] {
+                let mut i = a.j as usize;
+                path.clear();
+                while flag[i] != ku {
+                    path.push(i as u32);
+                    flag[i] = ku;
+                    i = parent[i] as usize;
+                }
+                // a later path goes before the earlier ones, each path leaf first
+                row.extend(path.iter().rev());
+            }
+            for &j in row.iter().rev() {
+                li[lp[j as usize] + cnt[j as usize]] = ku;
+                cnt[j as usize] += 1;
+                rj.push(j);
+            }
+            rp[k + 1] = rj.len();
+        }
+        debug_assert!(rj.len() == nl && (0..nb).all(|j| cnt[j] == lp[j + 1] - lp[j]));
         let scal: Vec<[u32; 2]> = perm.iter().map(|&b| scal0[b]).collect();
         Symbolic {
             nb,
             scal,
-            parent,
             lp,
+            li,
+            rp,
+            rj,
             asm_p,
             asm,
         }
     }
 
+    #[inline(never)]
     fn numeric(&mut self, vals: &[f64]) -> Result<Stats, Failure> {
         let s = self.sym.as_ref().expect("analysed");
         let nb = s.nb;
@@ -396,26 +435,22 @@ impl Kkt {
             scale[e] = scale[e].max(se);
         }
         let nl = s.lp[nb];
-        self.li.resize(nl, 0);
         self.lx.resize(nl, [0.0; 4]);
         self.dinv.resize(nb, [0.0; 4]);
         w.lnz.clear();
         w.lnz.resize(nb, 0);
-        w.flag.clear();
-        w.flag.resize(nb, NONE);
         w.z.resize(nb, [0.0; 4]);
-        w.pattern.resize(nb, 0);
-        w.stack.resize(nb, 0);
-        let (lnz, flag, z, pattern, stackbuf) = (&mut w.lnz, &mut w.flag, &mut w.z, &mut w.pattern, &mut w.stack);
+        let (lnz, z) = (&mut w.lnz, &mut w.z);
         let mut stats = Stats {
             l_blocks: nl,
             ..Stats::default()
         };
         for k in 0..nb {
-            let ku = k as u32;
+            let row = &s.rj[s.rp[k]..s.rp[k + 1]];
+            for &j in row {
+                z[j as usize] = [0.0; 4];
+            }
             let mut dk: B = [0.0; 4];
-            flag[k] = ku;
-            let mut top = nb;
             for a in &s.asm[s.asm_p[k]..s.asm_p[k + 1]] {
                 let v = vals[a.t as usize];
                 let j = a.j as usize;
@@ -425,35 +460,17 @@ impl Kkt {
                         let p = a.pos as usize;
                         dk[(p % 2) * 2 + p / 2] += v;
                     }
-                    continue;
+                } else {
+                    z[j][a.pos as usize] += v;
                 }
-                if flag[j] != ku {
-                    // reach of j in the elimination tree, pushed in topological order
-                    let mut len = 0;
-                    let mut i = j;
-                    while flag[i] != ku {
-                        pattern[len] = i as u32;
-                        len += 1;
-                        flag[i] = ku;
-                        z[i] = [0.0; 4];
-                        i = s.parent[i] as usize;
-                    }
-                    while len > 0 {
-                        len -= 1;
-                        top -= 1;
-                        stackbuf[top] = pattern[len];
-                    }
-                }
-                z[j][a.pos as usize] += v;
             }
-            for &j in &stackbuf[top..nb] {
+            for &j in row {
                 let j = j as usize;
                 let w = z[j];
                 let (p0, p1) = (s.lp[j], s.lp[j] + lnz[j]);
-                for p in p0..p1 {
-                    let i = self.li[p] as usize;
-                    let u = mul(&self.lx[p], &w);
-                    let zi = &mut z[i];
+                for (&i, l) in s.li[p0..p1].iter().zip(&self.lx[p0..p1]) {
+                    let u = mul(l, &w);
+                    let zi = &mut z[i as usize];
                     for q in 0..4 {
                         zi[q] -= u[q];
                     }
@@ -463,7 +480,6 @@ impl Kkt {
                 for q in 0..4 {
                     dk[q] -= u[q];
                 }
-                self.li[p1] = ku;
                 self.lx[p1] = lkj;
                 lnz[j] += 1;
             }
@@ -504,12 +520,11 @@ impl Kkt {
                 .iter()
                 .map(|sc| [b[sc[0] as usize], if sc[1] == NONE { 0.0 } else { b[sc[1] as usize] }]),
         );
-        let ln = |j: usize| s.lp[j]..s.lp[j + 1];
+        let col = |j: usize| s.li[s.lp[j]..s.lp[j + 1]].iter().zip(&self.lx[s.lp[j]..s.lp[j + 1]]);
         for j in 0..nb {
             let xj = x[j];
-            for p in ln(j) {
-                let l = &self.lx[p];
-                let xi = &mut x[self.li[p] as usize];
+            for (&i, l) in col(j) {
+                let xi = &mut x[i as usize];
                 xi[0] -= l[0] * xj[0] + l[1] * xj[1];
                 xi[1] -= l[2] * xj[0] + l[3] * xj[1];
             }
@@ -520,9 +535,8 @@ impl Kkt {
         }
         for j in (0..nb).rev() {
             let mut xj = x[j];
-            for p in ln(j) {
-                let l = &self.lx[p];
-                let xi = x[self.li[p] as usize];
+            for (&i, l) in col(j) {
+                let xi = x[i as usize];
                 xj[0] -= l[0] * xi[0] + l[2] * xi[1];
                 xj[1] -= l[1] * xi[0] + l[3] * xi[1];
             }
