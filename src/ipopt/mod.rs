@@ -201,7 +201,9 @@ fn guard<F: FnOnce(&mut Ctx) -> bool>(ud: sys::UserDataPtr, f: F) -> sys::Bool {
 }
 
 fn all_finite(v: &[f64]) -> bool {
-    v.iter().all(|x| x.is_finite())
+    // x - x is 0 for a finite x and NaN otherwise; the sum has no early exit, so it vectorizes
+    // (`all(is_finite)` did not: a tenth of the Jacobian callback's instructions)
+    v.iter().fold(0.0, |acc, x| acc + (x - x)) == 0.0
 }
 
 extern "C" fn cb_f(n: sys::Index, x: *mut f64, _new: sys::Bool, obj: *mut f64, ud: sys::UserDataPtr) -> sys::Bool {

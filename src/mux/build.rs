@@ -629,6 +629,12 @@ mod tests {
         ] {
             let mut ens = scen(s);
             ens.n = 6;
+            // a running state cost on the first plant, for its closed-form gradient
+            ens.plants[0]
+                .q
+                .iter_mut()
+                .enumerate()
+                .for_each(|(k, q)| *q = 0.3 + k as f64);
             let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();
             for form in [
                 Formulation::ZState,
@@ -656,6 +662,12 @@ mod tests {
         ] {
             let mut ens = scen(s);
             ens.n = 6;
+            // a running state cost on the first plant, for its closed-form gradient
+            ens.plants[0]
+                .q
+                .iter_mut()
+                .enumerate()
+                .for_each(|(k, q)| *q = 0.3 + k as f64);
             let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();
             for form in [
                 Formulation::Relax,
@@ -682,7 +694,10 @@ mod tests {
                 }
                 dual.nlp.jac_values(&x, &mut j2);
                 dual.nlp.hess_values(&x, 0.7, &lam, &mut h2);
-                for (a, b) in j1.iter().zip(&j2).chain(h1.iter().zip(&h2)) {
+                let (mut g1, mut g2) = (vec![0.0; x.len()], vec![0.0; x.len()]);
+                hand.nlp.grad_f(&x, &mut g1);
+                dual.nlp.grad_f(&x, &mut g2);
+                for (a, b) in j1.iter().zip(&j2).chain(h1.iter().zip(&h2)).chain(g1.iter().zip(&g2)) {
                     assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "{s}: {a} vs {b}");
                 }
                 assert!(

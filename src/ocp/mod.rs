@@ -266,6 +266,32 @@ fn closed_pair(
     }
 }
 
+/// The gradient of the quadratic objective elements in closed form (physical units) into
+/// `out[k]`, k over the element's variables: the control cost sum r u^2 / 2 (relaxed:
+/// w sum r v^2 / 2) and the state cost sum q x^2 / 2. False for the other kinds (dual
+/// numbers then).
+fn closed_gradient(kind: &Kind, y: &[f64], out: &mut [f64]) -> bool {
+    match kind {
+        Kind::Cost { weights: r, ctrl } => {
+            let nu = r.len();
+            match ctrl {
+                CtrlMap::Direct => (0..nu).for_each(|k| out[k] = r[k] * y[k]),
+                CtrlMap::Relaxed => {
+                    let w = y[nu];
+                    (0..nu).for_each(|k| out[k] = r[k] * y[k] * w);
+                    out[nu] = crate::plant::cost::control_cost(r, &y[..nu]);
+                }
+            }
+            true
+        }
+        Kind::StateCost { q } => {
+            (0..y.len()).for_each(|k| out[k] = q.get(k).copied().unwrap_or(0.0) * y[k]);
+            true
+        }
+        _ => false,
+    }
+}
+
 impl Kind {
     fn eval<T: Scalar>(&self, models: &[Model], h: f64, y: &[T], out: &mut [T]) {
         match self {
@@ -656,6 +682,9 @@ impl ElementNlp {
     fn jac_columns(&self, x: &[f64], v: &mut [f64], nonlinear: bool) {
         let mut y = [0.0; MAXV];
         let mut cols = [0usize; MAXV];
+        let mut jx = [0.0; MAXR * MAXR];
+        let mut yd = [Dual64::from_re(0.0); MAXV];
+        let mut out = [Dual64::from_re(0.0); MAXR];
         for e in self.elements.iter().filter(|e| !e.kind.is_objective()) {
             let nv = e.vars.len();
             let nc = if nonlinear {
@@ -677,7 +706,6 @@ impl ElementNlp {
             if let (true, Some(md)) = (nonlinear, self.closed_form_model(e)) {
                 // state columns in closed form: d(x_{t+1} - f)/dx = -df/dx
                 let nx = md.nx();
-                let mut jx = [0.0; MAXR * MAXR];
                 if md.state_jacobian(self.h, &y[..nx], &mut jx) {
                     for &k in cols[..nc].iter().filter(|&&k| k < nx) {
                         let sk = self.scale[e.vars[k]];
@@ -719,13 +747,11 @@ impl ElementNlp {
             if nc == 0 {
                 continue;
             }
-            let mut yd = [Dual64::from_re(0.0); MAXV];
             for j in 0..nv {
                 yd[j] = Dual64::from_re(y[j]);
             }
             for &k in &cols[..nc] {
                 yd[k].eps = self.scale[e.vars[k]];
-                let mut out = [Dual64::from_re(0.0); MAXR];
                 e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
                 yd[k].eps = 0.0;
                 for r in 0..e.nrows {
@@ -784,17 +810,26 @@ impl ipopt::Nlp for ElementNlp {
     fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
         g.iter_mut().for_each(|v| *v = 0.0);
         let mut y = [0.0; MAXV];
+        let mut yd = [Dual64::from_re(0.0); MAXV];
+        let mut out = [Dual64::from_re(0.0); MAXR];
+        let mut dy = [0.0; MAXV];
         for e in self.elements.iter().filter(|e| e.kind.is_objective()) {
             self.local(e, x, &mut y);
             let nv = e.vars.len();
-            for k in 0..nv {
-                let mut yd = [Dual64::from_re(0.0); MAXV];
-                for j in 0..nv {
-                    yd[j] = Dual64::from_re(y[j]);
+            if self.closed_form && closed_gradient(&e.kind, &y[..nv], &mut dy) {
+                // dy[k] is the derivative in physical units
+                for k in 0..nv {
+                    g[e.vars[k]] += dy[k] * self.scale[e.vars[k]] * self.obj_scale;
                 }
+                continue;
+            }
+            for j in 0..nv {
+                yd[j] = Dual64::from_re(y[j]);
+            }
+            for k in 0..nv {
                 yd[k].eps = self.scale[e.vars[k]];
-                let mut out = [Dual64::from_re(0.0); MAXR];
                 e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
+                yd[k].eps = 0.0;
                 g[e.vars[k]] += out[0].eps * self.obj_scale;
             }
         }
@@ -814,15 +849,17 @@ impl ipopt::Nlp for ElementNlp {
         // Columns of variables that enter linearly are constant (a dynamics row
         // x_{t+1,r} - f_r in x_{t+1}, controls through a constant input matrix, sums):
         // evaluated once, copied afterwards; only the nonlinear columns get dual passes.
-        let c = self.jac_const.take().unwrap_or_else(|| {
-            let mut c = vec![0.0; v.len()];
-            self.jac_columns(x, &mut c, false);
-            c
-        });
-        v.copy_from_slice(&c);
-        // kept for the next evaluations only when finite (a NaN start is evaluated again)
-        if c.iter().all(|a| a.is_finite()) {
-            self.jac_const = Some(c);
+        match &self.jac_const {
+            Some(c) => v.copy_from_slice(c),
+            None => {
+                let mut c = vec![0.0; v.len()];
+                self.jac_columns(x, &mut c, false);
+                v.copy_from_slice(&c);
+                // kept for the next evaluations only when finite (a NaN start is evaluated again)
+                if c.iter().all(|a| a.is_finite()) {
+                    self.jac_const = Some(c);
+                }
+            }
         }
         self.jac_columns(x, v, true);
     }
@@ -831,11 +868,16 @@ impl ipopt::Nlp for ElementNlp {
         let mut y = [0.0; MAXV];
         // after the switch the w v pairs are left out (see `convexify_on_inertia`)
         let convex = self.convexified_at.is_some();
+        // work arrays set up once per call, not per element (their clearing was a third of
+        // this callback's instructions)
+        let mut wbuf = [0.0; MAXR];
+        let mut hx = [0.0; MAXR * MAXR];
+        let mut yd = [HyperDual64::from_re(0.0); MAXV];
+        let mut out = [HyperDual64::from_re(0.0); MAXR];
         for e in &self.elements {
             if e.hpairs.is_empty() {
                 continue;
             }
-            let mut wbuf = [0.0; MAXR];
             let weights = if e.kind.is_objective() {
                 wbuf[0] = sigma * self.obj_scale;
                 &wbuf[..1]
@@ -850,7 +892,6 @@ impl ipopt::Nlp for ElementNlp {
             }
             self.local(e, x, &mut y);
             let nv = e.vars.len();
-            let mut hx = [0.0; MAXR * MAXR];
             let nxc = match self.closed_form_model(e) {
                 Some(md) if md.state_hessian(self.h, &y[..md.nx()], weights, &mut hx) => md.nx(),
                 _ => 0,
@@ -863,7 +904,6 @@ impl ipopt::Nlp for ElementNlp {
                 _ => None,
             };
             // hyper-duals set up at the first pair no closed form covers
-            let mut yd = [HyperDual64::from_re(0.0); MAXV];
             let mut yd_ready = false;
             for (slot, &(a, b)) in e.hpairs.iter().enumerate() {
                 if convex && e.wv_pair[slot] {
@@ -889,7 +929,6 @@ impl ipopt::Nlp for ElementNlp {
                 }
                 yd[a].eps1 = self.scale[e.vars[a]];
                 yd[b].eps2 = self.scale[e.vars[b]];
-                let mut out = [HyperDual64::from_re(0.0); MAXR];
                 e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
                 yd[a].eps1 = 0.0;
                 yd[b].eps2 = 0.0;
