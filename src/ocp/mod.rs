@@ -49,7 +49,7 @@ pub enum CtrlMap {
 }
 
 /// What an element computes.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum Kind {
     /// Local vars [x_t, ctrl, x_{t+1}]: rows x_{t+1} - f(x_t, u).
     Dynamics {
@@ -107,30 +107,47 @@ pub enum Kind {
     },
 }
 
-/// One element: its kind, the global variables it reads, the rows it fills.
+/// One element: its kind, the global variables it reads, the rows it fills. Its lists live in
+/// the NLP's shared arrays (`ElementNlp::vars`, `jvars`, `pairs`), so that a callback walks
+/// memory in order: measured, with a struct of seven small vectors per element (272 bytes
+/// plus seven heap blocks) the objective callback spent 44% of its time on the stride to the
+/// next element.
 #[derive(Debug, Clone)]
 pub struct Element {
-    /// What it computes.
-    pub kind: Kind,
-    /// Global variable indices (local order).
-    pub vars: Vec<usize>,
-    /// First row (ignored for objective elements).
+    /// What it computes: an index into [`ElementNlp::kinds`].
+    pub kind: u32,
+    /// First row (0 for objective elements).
     pub row0: usize,
     /// Number of rows (0 for objective elements).
-    pub nrows: usize,
-    /// Factor applied to each row.
-    pub row_scale: Vec<f64>,
-    /// Local variables that enter nonlinearly: only their Jacobian columns change with x
-    /// (a variable with no second derivative has a constant first derivative).
-    jvars: Vec<usize>,
-    /// Pairs (a, b) of local variables with a nonzero second derivative.
-    hpairs: Vec<(usize, usize)>,
-    /// Jacobian value slot per (row, local var).
-    jac_slot: Vec<usize>,
-    /// Hessian value slot per pair in `hpairs`.
-    hess_slot: Vec<usize>,
-    /// Per pair in `hpairs`: the product w v of the relaxation (see [`Kind::is_wv_pair`]).
-    wv_pair: Vec<bool>,
+    nrows: u8,
+    /// Number of variables.
+    nv: u8,
+    /// Number of local variables that enter nonlinearly: only their Jacobian columns change
+    /// with x (a variable with no second derivative has a constant first derivative).
+    nj: u8,
+    /// An objective term (no rows).
+    objective: bool,
+    /// Its global variable indices: `ElementNlp::vars[v0..v0 + nv]` (local order).
+    v0: u32,
+    /// Its nonlinear local variables: `ElementNlp::jvars[j0..j0 + nj]`.
+    j0: u32,
+    /// First Jacobian value slot; the block is dense, row-major: slot of (row r, local var k)
+    /// is `jac0 + r nv + k`.
+    jac0: u32,
+    /// Its Hessian pairs: `ElementNlp::pairs[p0..p0 + np]`.
+    p0: u32,
+    np: u32,
+}
+
+/// A pair (a, b) of local variables of an element with a nonzero second derivative.
+#[derive(Debug, Clone, Copy)]
+struct Pair {
+    a: u8,
+    b: u8,
+    /// the product w v of the relaxation (see [`Kind::is_wv_pair`])
+    wv: bool,
+    /// Hessian value slot
+    slot: u32,
 }
 
 /// The z map of the paper (eq. constraintEq, m-of-M form of the remark) on scaled controls.
@@ -473,9 +490,19 @@ pub struct ElementNlp {
     pub gl: Vec<f64>,
     /// Constraint upper bounds.
     pub gu: Vec<f64>,
-    /// Elements (change them only before the first evaluation: the constant Jacobian
-    /// columns are cached then).
+    /// Elements, in the order they were added.
     pub elements: Vec<Element>,
+    /// The distinct kinds the elements name (change them only before the first evaluation:
+    /// the constant Jacobian columns are cached then).
+    pub kinds: Vec<Kind>,
+    /// Global variable indices of all elements (see [`Element`]).
+    vars: Vec<u32>,
+    /// Nonlinear local variables of all elements.
+    jvars: Vec<u8>,
+    /// Hessian pairs of all elements.
+    pairs: Vec<Pair>,
+    /// Factor applied to each constraint row.
+    row_scale: Vec<f64>,
     /// Objective factor.
     pub obj_scale: f64,
     jac_rows: Vec<usize>,
@@ -561,24 +588,25 @@ impl Builder {
         let mut hmap = PairMap::default();
         let (mut jr, mut jc, mut hr, mut hc) = (vec![], vec![], vec![], vec![]);
         let mut elements = Vec::with_capacity(self.elements.len());
-        for (kind, vars, row0, nrows, row_scale) in self.elements {
+        let mut kinds: Vec<Kind> = vec![];
+        let (mut evars, mut ejv, mut pairs) = (vec![], vec![], vec![]);
+        let mut row_scale = vec![1.0; self.gl.len()];
+        for (kind, vars, row0, nrows, rs) in self.elements {
             assert!(vars.len() <= MAXV && nrows <= MAXR, "element too large");
             let hvars = kind.nonlinear_vars(&self.models, vars.len());
+            row_scale[row0..row0 + nrows].copy_from_slice(&rs);
             // every row belongs to one element, so Jacobian entries are never shared. Each
             // element keeps its dense block, structural zeros included: measured (callgrind, UW
             // vehicles), dropping them shrinks MUMPS' arrowhead work but its ordering then
             // produces larger factors, 13% more instructions over the solves.
-            let mut jac_slot = Vec::with_capacity(nrows * vars.len());
+            let jac0 = jr.len();
             for r in 0..nrows {
                 for &v in &vars {
-                    jac_slot.push(jr.len());
                     jr.push(row0 + r);
                     jc.push(v);
                 }
             }
-            let mut hess_slot = vec![];
-            let mut hpairs = vec![];
-            let mut wv_pair = vec![];
+            let p0 = pairs.len();
             for (ia, &a) in hvars.iter().enumerate() {
                 for &b in &hvars[ia..] {
                     let pk = kind.pair_kind(&self.models, a, b);
@@ -594,25 +622,45 @@ impl Builder {
                         next
                     });
                     if pk == PairKind::Eval {
-                        hpairs.push((a, b));
-                        hess_slot.push(slot);
-                        wv_pair.push(kind.is_wv_pair(&self.models, a, b));
+                        pairs.push(Pair {
+                            a: a as u8,
+                            b: b as u8,
+                            wv: kind.is_wv_pair(&self.models, a, b),
+                            slot: slot as u32,
+                        });
                     }
                 }
             }
+            let objective = kind.is_objective();
+            // one entry per distinct kind (a few per plant): the elements of a kind share it
+            let found = kinds.iter().enumerate().rev().take(64).find(|(_, k)| **k == kind);
+            let ki = match found.map(|(i, _)| i) {
+                Some(i) => i,
+                None => {
+                    kinds.push(kind);
+                    kinds.len() - 1
+                }
+            };
             elements.push(Element {
-                kind,
-                vars,
+                kind: ki as u32,
                 row0,
-                nrows,
-                row_scale,
-                jvars: hvars,
-                hpairs,
-                jac_slot,
-                hess_slot,
-                wv_pair,
+                nrows: nrows as u8,
+                nv: vars.len() as u8,
+                nj: hvars.len() as u8,
+                objective,
+                v0: evars.len() as u32,
+                j0: ejv.len() as u32,
+                jac0: jac0 as u32,
+                p0: p0 as u32,
+                np: (pairs.len() - p0) as u32,
             });
+            evars.extend(vars.iter().map(|&v| v as u32));
+            ejv.extend(hvars.iter().map(|&k| k as u8));
         }
+        assert!(
+            evars.len() < u32::MAX as usize && jr.len() < u32::MAX as usize && hr.len() < u32::MAX as usize,
+            "NLP too large for 32-bit element indices"
+        );
         let input_b = self.models.iter().map(|md| input_matrix(md, self.h)).collect();
         ElementNlp {
             models: self.models,
@@ -623,6 +671,11 @@ impl Builder {
             gl: self.gl,
             gu: self.gu,
             elements,
+            kinds,
+            vars: evars,
+            jvars: ejv,
+            pairs,
+            row_scale,
             obj_scale,
             jac_rows: jr,
             jac_cols: jc,
@@ -647,32 +700,35 @@ impl ElementNlp {
     pub fn to_physical(&self, x: &[f64]) -> Vec<f64> {
         x.iter().zip(&self.scale).map(|(a, s)| a * s).collect()
     }
-    fn local(&self, e: &Element, x: &[f64], y: &mut [f64]) {
-        for (k, &v) in e.vars.iter().enumerate() {
-            y[k] = x[v] * self.scale[v];
+    /// What element `e` computes.
+    pub fn kind(&self, e: &Element) -> &Kind {
+        &self.kinds[e.kind as usize]
+    }
+    /// Global variable indices of element `e` (local order).
+    fn evars(&self, e: &Element) -> &[u32] {
+        &self.vars[e.v0 as usize..e.v0 as usize + e.nv as usize]
+    }
+    /// Physical local values of element `e` at scaled x into `y`; returns how many.
+    fn local(&self, e: &Element, x: &[f64], y: &mut [f64]) -> usize {
+        for (k, &v) in self.evars(e).iter().enumerate() {
+            y[k] = x[v as usize] * self.scale[v as usize];
         }
+        e.nv as usize
     }
     /// Physical objective (unscaled) at physical point x.
     pub fn objective_physical(&self, xp: &[f64]) -> f64 {
         let mut s = 0.0;
         let mut out = [0.0; MAXR];
-        for e in self.elements.iter().filter(|e| e.kind.is_objective()) {
-            let y: Vec<f64> = e.vars.iter().map(|&v| xp[v]).collect();
-            e.kind.eval(&self.models, self.h, &y, &mut out);
+        for e in self.elements.iter().filter(|e| e.objective) {
+            let y: Vec<f64> = self.evars(e).iter().map(|&v| xp[v as usize]).collect();
+            self.kind(e).eval(&self.models, self.h, &y, &mut out);
             s += out[0];
         }
         s
     }
-    /// Unscaled-row constraint residuals (element rows before row scaling) at a physical point.
-    pub fn element_values_physical(&self, e: &Element, xp: &[f64]) -> Vec<f64> {
-        let y: Vec<f64> = e.vars.iter().map(|&v| xp[v]).collect();
-        let mut out = [0.0; MAXR];
-        e.kind.eval(&self.models, self.h, &y, &mut out);
-        out[..e.nrows.max(1)].to_vec()
-    }
     /// The model of a dynamics element whose state derivatives are taken in closed form.
     fn closed_form_model(&self, e: &Element) -> Option<&Model> {
-        match &e.kind {
+        match self.kind(e) {
             Kind::Dynamics { plant, .. } if self.closed_form => Some(&self.models[*plant]),
             _ => None,
         }
@@ -685,14 +741,17 @@ impl ElementNlp {
         let mut jx = [0.0; MAXR * MAXR];
         let mut yd = [Dual64::from_re(0.0); MAXV];
         let mut out = [Dual64::from_re(0.0); MAXR];
-        for e in self.elements.iter().filter(|e| !e.kind.is_objective()) {
-            let nv = e.vars.len();
+        for e in self.elements.iter().filter(|e| !e.objective) {
+            let nv = e.nv as usize;
+            let jvars = &self.jvars[e.j0 as usize..e.j0 as usize + e.nj as usize];
             let nc = if nonlinear {
-                cols[..e.jvars.len()].copy_from_slice(&e.jvars);
-                e.jvars.len()
+                for (c, &k) in cols.iter_mut().zip(jvars) {
+                    *c = k as usize;
+                }
+                jvars.len()
             } else {
                 let mut n = 0;
-                for k in (0..nv).filter(|k| !e.jvars.contains(k)) {
+                for k in (0..nv).filter(|&k| !jvars.contains(&(k as u8))) {
                     cols[n] = k;
                     n += 1;
                 }
@@ -702,15 +761,18 @@ impl ElementNlp {
                 continue;
             }
             self.local(e, x, &mut y);
+            let ev = self.evars(e);
+            let rs = &self.row_scale[e.row0..e.row0 + e.nrows as usize];
+            let slot = |r: usize, k: usize| e.jac0 as usize + r * nv + k;
             let mut nc = nc;
             if let (true, Some(md)) = (nonlinear, self.closed_form_model(e)) {
                 // state columns in closed form: d(x_{t+1} - f)/dx = -df/dx
                 let nx = md.nx();
                 if md.state_jacobian(self.h, &y[..nx], &mut jx) {
                     for &k in cols[..nc].iter().filter(|&&k| k < nx) {
-                        let sk = self.scale[e.vars[k]];
+                        let sk = self.scale[ev[k] as usize];
                         for r in 0..nx {
-                            v[e.jac_slot[r * nv + k]] -= jx[r * nx + k] * sk * e.row_scale[r];
+                            v[slot(r, k)] -= jx[r * nx + k] * sk * rs[r];
                         }
                     }
                     nc = retain(&mut cols[..nc], |k| k >= nx);
@@ -723,7 +785,7 @@ impl ElementNlp {
                     plant,
                     ctrl: CtrlMap::Relaxed,
                 },
-            ) = (nonlinear, self.closed_form, &e.kind)
+            ) = (nonlinear, self.closed_form, self.kind(e))
                 && let Some(bm) = self.input_b[*plant].as_deref()
             {
                 // relaxed control columns in closed form: u = w v enters as B u, so
@@ -732,14 +794,14 @@ impl ElementNlp {
                 let (nx, nu) = (md.nx(), md.nu());
                 let w = y[nx + nu];
                 for &k in cols[..nc].iter().filter(|&&k| (nx..=nx + nu).contains(&k)) {
-                    let sk = self.scale[e.vars[k]];
+                    let sk = self.scale[ev[k] as usize];
                     for r in 0..nx {
                         let d = if k < nx + nu {
                             bm[r * nu + (k - nx)] * w
                         } else {
                             (0..nu).map(|j| bm[r * nu + j] * y[nx + j]).sum()
                         };
-                        v[e.jac_slot[r * nv + k]] -= d * sk * e.row_scale[r];
+                        v[slot(r, k)] -= d * sk * rs[r];
                     }
                 }
                 nc = retain(&mut cols[..nc], |k| !(nx..=nx + nu).contains(&k));
@@ -750,12 +812,13 @@ impl ElementNlp {
             for j in 0..nv {
                 yd[j] = Dual64::from_re(y[j]);
             }
+            let kind = self.kind(e);
             for &k in &cols[..nc] {
-                yd[k].eps = self.scale[e.vars[k]];
-                e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
+                yd[k].eps = self.scale[ev[k] as usize];
+                kind.eval(&self.models, self.h, &yd[..nv], &mut out);
                 yd[k].eps = 0.0;
-                for r in 0..e.nrows {
-                    v[e.jac_slot[r * nv + k]] += out[r].eps * e.row_scale[r];
+                for r in 0..e.nrows as usize {
+                    v[slot(r, k)] += out[r].eps * rs[r];
                 }
             }
         }
@@ -800,9 +863,9 @@ impl ipopt::Nlp for ElementNlp {
         let mut s = 0.0;
         let mut y = [0.0; MAXV];
         let mut out = [0.0; MAXR];
-        for e in self.elements.iter().filter(|e| e.kind.is_objective()) {
-            self.local(e, x, &mut y);
-            e.kind.eval(&self.models, self.h, &y[..e.vars.len()], &mut out);
+        for e in self.elements.iter().filter(|e| e.objective) {
+            let nv = self.local(e, x, &mut y);
+            self.kind(e).eval(&self.models, self.h, &y[..nv], &mut out);
             s += out[0];
         }
         s * self.obj_scale
@@ -813,35 +876,36 @@ impl ipopt::Nlp for ElementNlp {
         let mut yd = [Dual64::from_re(0.0); MAXV];
         let mut out = [Dual64::from_re(0.0); MAXR];
         let mut dy = [0.0; MAXV];
-        for e in self.elements.iter().filter(|e| e.kind.is_objective()) {
-            self.local(e, x, &mut y);
-            let nv = e.vars.len();
-            if self.closed_form && closed_gradient(&e.kind, &y[..nv], &mut dy) {
+        for e in self.elements.iter().filter(|e| e.objective) {
+            let nv = self.local(e, x, &mut y);
+            let (kind, ev) = (self.kind(e), self.evars(e));
+            if self.closed_form && closed_gradient(kind, &y[..nv], &mut dy) {
                 // dy[k] is the derivative in physical units
-                for k in 0..nv {
-                    g[e.vars[k]] += dy[k] * self.scale[e.vars[k]] * self.obj_scale;
+                for (k, &gv) in ev.iter().enumerate() {
+                    g[gv as usize] += dy[k] * self.scale[gv as usize] * self.obj_scale;
                 }
                 continue;
             }
             for j in 0..nv {
                 yd[j] = Dual64::from_re(y[j]);
             }
-            for k in 0..nv {
-                yd[k].eps = self.scale[e.vars[k]];
-                e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
+            for (k, &gv) in ev.iter().enumerate() {
+                yd[k].eps = self.scale[gv as usize];
+                kind.eval(&self.models, self.h, &yd[..nv], &mut out);
                 yd[k].eps = 0.0;
-                g[e.vars[k]] += out[0].eps * self.obj_scale;
+                g[gv as usize] += out[0].eps * self.obj_scale;
             }
         }
     }
     fn g(&mut self, x: &[f64], g: &mut [f64]) {
         let mut y = [0.0; MAXV];
         let mut out = [0.0; MAXR];
-        for e in self.elements.iter().filter(|e| !e.kind.is_objective()) {
-            self.local(e, x, &mut y);
-            e.kind.eval(&self.models, self.h, &y[..e.vars.len()], &mut out);
-            for r in 0..e.nrows {
-                g[e.row0 + r] = out[r] * e.row_scale[r];
+        for e in self.elements.iter().filter(|e| !e.objective) {
+            let nv = self.local(e, x, &mut y);
+            self.kind(e).eval(&self.models, self.h, &y[..nv], &mut out);
+            let nr = e.nrows as usize;
+            for r in 0..nr {
+                g[e.row0 + r] = out[r] * self.row_scale[e.row0 + r];
             }
         }
     }
@@ -875,28 +939,30 @@ impl ipopt::Nlp for ElementNlp {
         let mut yd = [HyperDual64::from_re(0.0); MAXV];
         let mut out = [HyperDual64::from_re(0.0); MAXR];
         for e in &self.elements {
-            if e.hpairs.is_empty() {
+            if e.np == 0 {
                 continue;
             }
-            let weights = if e.kind.is_objective() {
+            let weights = if e.objective {
                 wbuf[0] = sigma * self.obj_scale;
                 &wbuf[..1]
             } else {
-                for r in 0..e.nrows {
-                    wbuf[r] = lambda[e.row0 + r] * e.row_scale[r];
+                let nr = e.nrows as usize;
+                for r in 0..nr {
+                    wbuf[r] = lambda[e.row0 + r] * self.row_scale[e.row0 + r];
                 }
-                &wbuf[..e.nrows]
+                &wbuf[..nr]
             };
             if weights.iter().all(|w| *w == 0.0) {
                 continue;
             }
-            self.local(e, x, &mut y);
-            let nv = e.vars.len();
+            let nv = self.local(e, x, &mut y);
+            let (kind, ev) = (self.kind(e), self.evars(e));
+            let sc = |k: usize| self.scale[ev[k] as usize];
             let nxc = match self.closed_form_model(e) {
                 Some(md) if md.state_hessian(self.h, &y[..md.nx()], weights, &mut hx) => md.nx(),
                 _ => 0,
             };
-            let b_in = match &e.kind {
+            let b_in = match kind {
                 Kind::Dynamics {
                     plant,
                     ctrl: CtrlMap::Relaxed,
@@ -905,20 +971,21 @@ impl ipopt::Nlp for ElementNlp {
             };
             // hyper-duals set up at the first pair no closed form covers
             let mut yd_ready = false;
-            for (slot, &(a, b)) in e.hpairs.iter().enumerate() {
-                if convex && e.wv_pair[slot] {
+            for p in &self.pairs[e.p0 as usize..(e.p0 + e.np) as usize] {
+                if convex && p.wv {
                     continue;
                 }
-                let sab = self.scale[e.vars[a]] * self.scale[e.vars[b]];
+                let (a, b, slot) = (p.a as usize, p.b as usize, p.slot as usize);
+                let sab = sc(a) * sc(b);
                 if a < nxc && b < nxc {
                     // closed form: d2 (x_{t+1} - f) = -d2 f
-                    v[e.hess_slot[slot]] -= hx[a * nxc + b] * sab;
+                    v[slot] -= hx[a * nxc + b] * sab;
                     continue;
                 }
                 if self.closed_form
-                    && let Some(d2) = closed_pair(&e.kind, &self.models, b_in, &y[..nv], weights, a, b)
+                    && let Some(d2) = closed_pair(kind, &self.models, b_in, &y[..nv], weights, a, b)
                 {
-                    v[e.hess_slot[slot]] += d2 * sab;
+                    v[slot] += d2 * sab;
                     continue;
                 }
                 if !yd_ready {
@@ -927,16 +994,16 @@ impl ipopt::Nlp for ElementNlp {
                     }
                     yd_ready = true;
                 }
-                yd[a].eps1 = self.scale[e.vars[a]];
-                yd[b].eps2 = self.scale[e.vars[b]];
-                e.kind.eval(&self.models, self.h, &yd[..nv], &mut out);
+                yd[a].eps1 = sc(a);
+                yd[b].eps2 = sc(b);
+                kind.eval(&self.models, self.h, &yd[..nv], &mut out);
                 yd[a].eps1 = 0.0;
                 yd[b].eps2 = 0.0;
                 let mut s = 0.0;
                 for (r, w) in weights.iter().enumerate() {
                     s += w * out[r].eps1eps2;
                 }
-                v[e.hess_slot[slot]] += s;
+                v[slot] += s;
             }
         }
     }

@@ -266,8 +266,8 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
     let mut b = build(ens, &form);
     if which == Which::A {
         // the paper's z on physical controls
-        for e in b.nlp.elements.iter_mut() {
-            if let Kind::ZState { umax, .. } = &mut e.kind {
+        for k in b.nlp.kinds.iter_mut() {
+            if let Kind::ZState { umax, .. } = k {
                 umax.iter_mut().for_each(|v| *v = 1.0);
             }
         }
@@ -458,7 +458,7 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
             .nlp
             .elements
             .iter()
-            .find(|e| matches!(e.kind, Kind::ZState { .. }))
+            .find(|e| matches!(b.nlp.kind(e), Kind::ZState { .. }))
             .map(|e| e.row0)
             .unwrap_or(0);
         [y[r0] / os, y[r0 + 1] / os]
