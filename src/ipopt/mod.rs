@@ -201,9 +201,9 @@ fn guard<F: FnOnce(&mut Ctx) -> bool>(ud: sys::UserDataPtr, f: F) -> sys::Bool {
 }
 
 fn all_finite(v: &[f64]) -> bool {
-    // x - x is 0 for a finite x and NaN otherwise; the sum has no early exit, so it vectorizes
+    // 0 x is 0 for a finite x and NaN otherwise; the sum has no early exit, so it vectorizes
     // (`all(is_finite)` did not: a tenth of the Jacobian callback's instructions)
-    v.iter().fold(0.0, |acc, x| acc + (x - x)) == 0.0
+    v.iter().fold(0.0, |acc, x| acc + x * 0.0) == 0.0
 }
 
 extern "C" fn cb_f(n: sys::Index, x: *mut f64, _new: sys::Bool, obj: *mut f64, ud: sys::UserDataPtr) -> sys::Bool {
@@ -740,6 +740,14 @@ pub fn solve(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn all_finite_refuses_nan_and_both_infinities() {
+        assert!(all_finite(&[]) && all_finite(&[-0.0, 3.0, -1e308, 5e-324]));
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            assert!(!all_finite(&[1.0, bad, 2.0]), "{bad}");
+        }
+    }
 
     /// min (x - 2)^2 on [-10, 10]; f is NaN for x > 1.5 and the gradient panics for x > 1.9.
     fn nasty() -> OneVar {
