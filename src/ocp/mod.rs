@@ -765,8 +765,9 @@ impl ElementNlp {
             let rs = &self.row_scale[e.row0..e.row0 + e.nrows as usize];
             let slot = |r: usize, k: usize| e.jac0 as usize + r * nv + k;
             let mut nc = nc;
-            if let (true, Some(md)) = (nonlinear, self.closed_form_model(e)) {
-                // state columns in closed form: d(x_{t+1} - f)/dx = -df/dx
+            if let Some(md) = self.closed_form_model(e) {
+                // state columns in closed form: d(x_{t+1} - f)/dx = -df/dx (the nonlinear ones
+                // at every call, the linear ones once, in the constant pass)
                 let nx = md.nx();
                 if md.state_jacobian(self.h, &y[..nx], &mut jx) {
                     for &k in cols[..nc].iter().filter(|&&k| k < nx) {
@@ -805,6 +806,28 @@ impl ElementNlp {
                     }
                 }
                 nc = retain(&mut cols[..nc], |k| !(nx..=nx + nu).contains(&k));
+            }
+            if let (false, true, Kind::Dynamics { plant, ctrl }) = (nonlinear, self.closed_form, self.kind(e))
+                && let Some(bm) = self.input_b[*plant].as_deref()
+            {
+                // the constant columns of a step: d(x_{t+1} - f)/dx_{t+1} = I and, for a direct
+                // control, d/du_k = -B_k
+                let md = &self.models[*plant];
+                let (nx, nu) = (md.nx(), md.nu());
+                let next = nx + nu + usize::from(*ctrl == CtrlMap::Relaxed);
+                for &k in &cols[..nc] {
+                    let sk = self.scale[ev[k] as usize];
+                    if k >= next {
+                        let r = k - next;
+                        v[slot(r, k)] += sk * rs[r];
+                    } else if *ctrl == CtrlMap::Direct && k >= nx {
+                        for r in 0..nx {
+                            v[slot(r, k)] -= bm[r * nu + (k - nx)] * sk * rs[r];
+                        }
+                    }
+                }
+                let direct = *ctrl == CtrlMap::Direct;
+                nc = retain(&mut cols[..nc], |k| k < nx || (!direct && k < next));
             }
             if nc == 0 {
                 continue;
