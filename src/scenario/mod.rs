@@ -419,6 +419,25 @@ pub fn validate(spec: ScenarioSpec, path: &Path) -> Result<Ensemble, InputError>
         let model = model_of(path, &at, p)?;
         plants.push(plant(path, &at, p, model, h)?);
     }
+    // Ipopt counts nonzeros in 32-bit integers: the relaxation's dynamics Jacobian alone has
+    // nx (2 nx + nu + 1) entries per plant and step
+    let per_step: usize = plants
+        .iter()
+        .map(|p| p.model.nx() * (2 * p.model.nx() + p.model.nu() + 1))
+        .sum();
+    if (per_step as u128) * (n as u128) > i32::MAX as u128 {
+        return err(
+            path,
+            "horizon.steps",
+            format!(
+                "{n} steps of these {} plants make about {} Jacobian nonzeros, more than Ipopt's \
+                 32-bit indices allow ({}): fewer steps or plants",
+                plants.len(),
+                per_step as u128 * n as u128,
+                i32::MAX
+            ),
+        );
+    }
     Ok(Ensemble {
         name: spec.name.clone().unwrap_or_else(|| {
             path.file_stem()

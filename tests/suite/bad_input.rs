@@ -57,6 +57,19 @@ fn scenario_corpus() {
             vec!["relax_hessian", "line", "`auto` or `exact`"],
         ),
         (
+            // 10,000,000 steps of the two satellites: 240 million Jacobian entries fit, but
+            // of 12 copies of them not (checked before anything is built)
+            "too_large_for_ipopt",
+            {
+                let plants: String = b[b.find("[[plant]]").unwrap()..].to_string();
+                let extra: String = (0..5)
+                    .map(|k| plants.replace("name = \"", &format!("name = \"x{k}")))
+                    .collect();
+                format!("{}\n{extra}", b.replace("steps = 100", "steps = 10000000"))
+            },
+            vec!["horizon.steps", "Jacobian nonzeros", "2147483647"],
+        ),
+        (
             "linear_solver",
             format!("{b}\n[solver]\nlinear_solver = \"pardiso\"\n"),
             vec!["linear_solver", "line", "`auto`, `ldl`, `mumps`"],
