@@ -472,7 +472,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     let res = match res {
         Ok(r) => r,
         Err(e) => {
-            if e.0.contains("Ipopt rejected option") {
+            if e.0.contains("Ipopt rejected option") || e.0.contains("too large for Ipopt") {
                 return Err(input(format!("{}: {}", scen_path.display(), e.0)));
             }
             eprintln!("mux-ocp: {}", e.0);

@@ -167,6 +167,8 @@ pub enum SetupError {
     Create,
     /// The log file could not be opened.
     LogFile(String),
+    /// A size exceeds Ipopt's 32-bit indices.
+    TooLarge(String),
 }
 
 impl std::fmt::Display for SetupError {
@@ -175,6 +177,7 @@ impl std::fmt::Display for SetupError {
             SetupError::BadOption(s) => write!(f, "Ipopt rejected option {s}"),
             SetupError::Create => write!(f, "Ipopt could not create the problem"),
             SetupError::LogFile(s) => write!(f, "Ipopt could not open log file {s}"),
+            SetupError::TooLarge(s) => write!(f, "the NLP is too large for Ipopt's 32-bit indices: {s}"),
         }
     }
 }
@@ -390,14 +393,23 @@ impl LogTarget {
 }
 
 /// Ipopt's problem object for `nlp`'s sizes, bounds and sparsity counts, with our callbacks;
-/// null when Ipopt refuses it.
-fn create_problem(nlp: &dyn Nlp) -> sys::IpoptProblem {
-    let (mut xl, mut xu) = nlp.var_bounds();
-    let (mut gl, mut gu) = nlp.con_bounds();
+/// null when Ipopt refuses it; an error when a size does not fit Ipopt's index type.
+fn create_problem(nlp: &dyn Nlp) -> Result<sys::IpoptProblem, SetupError> {
     let nj = nlp.jac_structure().0.len();
     let nh = nlp.hess_structure().0.len();
+    let sizes = [
+        ("variables", nlp.n()),
+        ("constraints", nlp.m()),
+        ("Jacobian nonzeros", nj),
+        ("Hessian nonzeros", nh),
+    ];
+    if let Some((what, k)) = sizes.iter().find(|(_, k)| *k > sys::Index::MAX as usize) {
+        return Err(SetupError::TooLarge(format!("{k} {what}, at most {}", sys::Index::MAX)));
+    }
+    let (mut xl, mut xu) = nlp.var_bounds();
+    let (mut gl, mut gu) = nlp.con_bounds();
     // SAFETY: arrays are of the stated sizes; Ipopt copies them.
-    unsafe {
+    Ok(unsafe {
         sys::CreateIpoptProblem(
             nlp.n() as sys::Index,
             xl.as_mut_ptr(),
@@ -414,7 +426,7 @@ fn create_problem(nlp: &dyn Nlp) -> sys::IpoptProblem {
             cb_jac,
             cb_h,
         )
-    }
+    })
 }
 
 /// Set one option on `prob`; false when Ipopt rejects it (unknown name, wrong type, bad value).
@@ -568,7 +580,9 @@ pub fn probe_options(options: &mut [(String, OptValue)]) -> Result<(), OptionRej
         lines.join(" | ")
     };
     // never solved, so the callbacks never run
-    let prob = create_problem(&OneVar::plain(0.0, 1.0, 0.5));
+    let Ok(prob) = create_problem(&OneVar::plain(0.0, 1.0, 0.5)) else {
+        return Ok(()); // one variable always fits
+    };
     if prob.is_null() {
         return Ok(()); // the real solve reports it
     }
@@ -647,7 +661,7 @@ pub fn solve(
 ) -> Result<Solution, SetupError> {
     let n = nlp.n();
     let m = nlp.m();
-    let prob = create_problem(nlp);
+    let prob = create_problem(nlp)?;
     if prob.is_null() {
         return Err(SetupError::Create);
     }
@@ -740,6 +754,44 @@ pub fn solve(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sizes_beyond_ipopts_index_type_are_an_error_not_a_wrapped_size() {
+        // claims 2^31 variables; nothing of that size is ever allocated (the check comes first)
+        struct Huge;
+        impl Nlp for Huge {
+            fn n(&self) -> usize {
+                1 << 31
+            }
+            fn m(&self) -> usize {
+                0
+            }
+            fn var_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+                unreachable!("bounds asked for before the size check")
+            }
+            fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+                unreachable!("bounds asked for before the size check")
+            }
+            fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
+                (vec![], vec![])
+            }
+            fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
+                (vec![], vec![])
+            }
+            fn f(&mut self, _: &[f64]) -> f64 {
+                0.0
+            }
+            fn grad_f(&mut self, _: &[f64], _: &mut [f64]) {}
+            fn g(&mut self, _: &[f64], _: &mut [f64]) {}
+            fn jac_values(&mut self, _: &[f64], _: &mut [f64]) {}
+            fn hess_values(&mut self, _: &[f64], _: f64, _: &[f64], _: &mut [f64]) {}
+        }
+        match solve(&mut Huge, &[], &[], &LogTarget::default()) {
+            Err(SetupError::TooLarge(s)) => assert!(s.contains("2147483648 variables"), "{s}"),
+            Err(e) => panic!("wrong error: {e}"),
+            Ok(_) => panic!("solved a problem with 2^31 variables"),
+        }
+    }
 
     #[test]
     fn all_finite_refuses_nan_and_both_infinities() {
