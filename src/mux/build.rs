@@ -266,6 +266,8 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
             .iter()
             .map(|p| p.r.iter().zip(p.uscale()).map(|(r, u)| r * u * u).fold(0.0, f64::max))
             .fold(0.0, f64::max);
+    // our KKT solver profits from a sparser pattern, MUMPS' ordering did not (see Builder::build)
+    b.drop_zeros = ens.solver.uses_ldl(ens.plants.len());
     let nlp = b.build(obj_scale);
     Built {
         nlp,
@@ -514,6 +516,7 @@ mod tests {
     //! Every derivative of every formulation against central finite differences, on both models.
     use super::*;
     use crate::ipopt::Nlp;
+    use std::collections::HashMap;
     use std::path::Path;
 
     fn scen(name: &str) -> Ensemble {
@@ -645,6 +648,57 @@ mod tests {
                 let mut b = build(&ens, &form);
                 let x = point(&ens, &b);
                 check(&mut b.nlp, &x);
+            }
+        }
+    }
+
+    #[test]
+    fn patterns_for_ldl_leave_out_exactly_the_entries_that_stay_zero() {
+        use crate::scenario::LinearSolver;
+        for s in [
+            "quick_satellites.toml",
+            "quick_uw.toml",
+            "two_rigid_bodies.toml",
+            "two_linear_terminal.toml",
+        ] {
+            let mut ens = scen(s);
+            ens.n = 6;
+            let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();
+            for form in [Formulation::Relax, Formulation::Schedule(mask), Formulation::ZState] {
+                let mut nlp = [LinearSolver::Mumps, LinearSolver::Ldl].map(|ls| {
+                    ens.solver.linear_solver = Some(ls);
+                    build(&ens, &form).nlp
+                });
+                let x = point(&ens, &build(&ens, &form));
+                let lam: Vec<f64> = (0..nlp[0].m()).map(|r| (r as f64 * 1.3).sin()).collect();
+                let mut maps = vec![];
+                for b in nlp.iter_mut() {
+                    let (jr, jc) = b.jac_structure();
+                    let (hr, hc) = b.hess_structure();
+                    let (mut jv, mut hv) = (vec![0.0; jr.len()], vec![0.0; hr.len()]);
+                    b.jac_values(&x, &mut jv);
+                    b.hess_values(&x, 0.7, &lam, &mut hv);
+                    let j: HashMap<(usize, usize), f64> = jr.into_iter().zip(jc).zip(jv).collect();
+                    let h: HashMap<(usize, usize), f64> = hr.into_iter().zip(hc).zip(hv).collect();
+                    maps.push((j, h));
+                }
+                let ((jd, hd), (js, hs)) = (&maps[0], &maps[1]);
+                // the ldl pattern is a subset; what it leaves out is zero, what it keeps agrees
+                for (full, sparse, what) in [(jd, js, "Jacobian"), (hd, hs, "Hessian")] {
+                    for (k, v) in full {
+                        match sparse.get(k) {
+                            Some(w) => assert_eq!(v, w, "{s}: {what} {k:?}"),
+                            None => assert_eq!(*v, 0.0, "{s}: {what} {k:?} left out but {v}"),
+                        }
+                    }
+                    assert!(sparse.keys().all(|k| full.contains_key(k)), "{s}: {what}");
+                }
+                if matches!(form, Formulation::Relax) {
+                    assert!(js.len() < jd.len(), "{s}: no Jacobian entry left out");
+                    if s.starts_with("quick_") {
+                        assert!(hs.len() < hd.len(), "{s}: no Hessian entry left out");
+                    }
+                }
             }
         }
     }

@@ -131,13 +131,16 @@ pub struct Element {
     v0: u32,
     /// Its nonlinear local variables: `ElementNlp::jvars[j0..j0 + nj]`.
     j0: u32,
-    /// First Jacobian value slot; the block is dense, row-major: slot of (row r, local var k)
-    /// is `jac0 + r nv + k`.
-    jac0: u32,
+    /// Its Jacobian value slots, row-major over (row r, local var k):
+    /// `ElementNlp::jslot[js0 + r nv + k]`, [`NO_SLOT`] for an entry left out of the pattern.
+    js0: u32,
     /// Its Hessian pairs: `ElementNlp::pairs[p0..p0 + np]`.
     p0: u32,
     np: u32,
 }
+
+/// Jacobian slot of an entry that is not in the pattern (a zero fixed by the formulation).
+const NO_SLOT: u32 = u32::MAX;
 
 /// A pair (a, b) of local variables of an element with a nonzero second derivative.
 #[derive(Debug, Clone, Copy)]
@@ -499,6 +502,8 @@ pub struct ElementNlp {
     vars: Vec<u32>,
     /// Nonlinear local variables of all elements.
     jvars: Vec<u8>,
+    /// Jacobian value slots of all elements (see [`Element`]).
+    jslot: Vec<u32>,
     /// Hessian pairs of all elements.
     pairs: Vec<Pair>,
     /// Factor applied to each constraint row.
@@ -537,6 +542,9 @@ pub struct Builder {
     gl: Vec<f64>,
     gu: Vec<f64>,
     elements: Vec<(Kind, Vec<usize>, usize, usize, Vec<f64>)>,
+    /// Leave the zeros the formulation fixes out of the Jacobian and Hessian patterns (see
+    /// [`Builder::build`]).
+    pub drop_zeros: bool,
 }
 
 impl Builder {
@@ -551,6 +559,7 @@ impl Builder {
             gl: vec![],
             gu: vec![],
             elements: vec![],
+            drop_zeros: false,
         }
     }
     /// Add `k` variables with scales and (physical) bounds; returns the first index.
@@ -589,28 +598,57 @@ impl Builder {
         let (mut jr, mut jc, mut hr, mut hc) = (vec![], vec![], vec![], vec![]);
         let mut elements = Vec::with_capacity(self.elements.len());
         let mut kinds: Vec<Kind> = vec![];
-        let (mut evars, mut ejv, mut pairs) = (vec![], vec![], vec![]);
+        let (mut evars, mut ejv, mut pairs, mut jslot) = (vec![], vec![], vec![], vec![]);
         let mut row_scale = vec![1.0; self.gl.len()];
+        let input_b: Vec<Option<Vec<f64>>> = self.models.iter().map(|md| input_matrix(md, self.h)).collect();
         for (kind, vars, row0, nrows, rs) in self.elements {
             assert!(vars.len() <= MAXV && nrows <= MAXR, "element too large");
             let hvars = kind.nonlinear_vars(&self.models, vars.len());
             row_scale[row0..row0 + nrows].copy_from_slice(&rs);
-            // every row belongs to one element, so Jacobian entries are never shared. Each
-            // element keeps its dense block, structural zeros included: measured (callgrind, UW
-            // vehicles), dropping them shrinks MUMPS' arrowhead work but its ordering then
-            // produces larger factors, 13% more instructions over the solves.
-            let jac0 = jr.len();
+            // every row belongs to one element, so Jacobian entries are never shared. With
+            // MUMPS each element keeps its dense block, structural zeros included: measured
+            // (callgrind, UW vehicles), dropping them shrinks MUMPS' arrowhead work but its
+            // ordering then produces larger factors, 13% more instructions over the solves.
+            // With `drop_zeros` (for ldl) a dynamics step leaves out what its constant columns
+            // fix at zero: the off-diagonal of I in x_{t+1} and the rows where B is zero.
+            let fixed_zero = |r: usize, k: usize| -> bool {
+                let Kind::Dynamics { plant, ctrl } = &kind else {
+                    return false;
+                };
+                let Some(bm) = input_b[*plant].as_deref().filter(|_| self.drop_zeros) else {
+                    return false;
+                };
+                let md = &self.models[*plant];
+                let (nx, nu) = (md.nx(), md.nu());
+                let next = nx + nu + usize::from(*ctrl == CtrlMap::Relaxed);
+                if k >= next {
+                    r != k - next
+                } else if k >= nx + nu {
+                    // the relaxed w column: -B v
+                    (0..nu).all(|j| bm[r * nu + j] == 0.0)
+                } else if k >= nx {
+                    bm[r * nu + (k - nx)] == 0.0
+                } else {
+                    false
+                }
+            };
+            let js0 = jslot.len();
             for r in 0..nrows {
-                for &v in &vars {
-                    jr.push(row0 + r);
-                    jc.push(v);
+                for (k, &v) in vars.iter().enumerate() {
+                    if fixed_zero(r, k) {
+                        jslot.push(NO_SLOT);
+                    } else {
+                        jslot.push(jr.len() as u32);
+                        jr.push(row0 + r);
+                        jc.push(v);
+                    }
                 }
             }
             let p0 = pairs.len();
             for (ia, &a) in hvars.iter().enumerate() {
                 for &b in &hvars[ia..] {
                     let pk = kind.pair_kind(&self.models, a, b);
-                    if pk == PairKind::Absent {
+                    if pk == PairKind::Absent || (self.drop_zeros && pk == PairKind::Zero) {
                         continue;
                     }
                     let (ga, gb) = (vars[a], vars[b]);
@@ -650,7 +688,7 @@ impl Builder {
                 objective,
                 v0: evars.len() as u32,
                 j0: ejv.len() as u32,
-                jac0: jac0 as u32,
+                js0: js0 as u32,
                 p0: p0 as u32,
                 np: (pairs.len() - p0) as u32,
             });
@@ -658,10 +696,9 @@ impl Builder {
             ejv.extend(hvars.iter().map(|&k| k as u8));
         }
         assert!(
-            evars.len() < u32::MAX as usize && jr.len() < u32::MAX as usize && hr.len() < u32::MAX as usize,
+            jslot.len() < u32::MAX as usize && hr.len() < u32::MAX as usize,
             "NLP too large for 32-bit element indices"
         );
-        let input_b = self.models.iter().map(|md| input_matrix(md, self.h)).collect();
         ElementNlp {
             models: self.models,
             h: self.h,
@@ -674,6 +711,7 @@ impl Builder {
             kinds,
             vars: evars,
             jvars: ejv,
+            jslot,
             pairs,
             row_scale,
             obj_scale,
@@ -763,7 +801,14 @@ impl ElementNlp {
             self.local(e, x, &mut y);
             let ev = self.evars(e);
             let rs = &self.row_scale[e.row0..e.row0 + e.nrows as usize];
-            let slot = |r: usize, k: usize| e.jac0 as usize + r * nv + k;
+            let js = &self.jslot[e.js0 as usize..e.js0 as usize + e.nrows as usize * nv];
+            // adds d to entry (r, k), which is in the pattern unless the formulation fixes it at 0
+            let mut add = |r: usize, k: usize, d: f64| {
+                let s = js[r * nv + k];
+                if s != NO_SLOT {
+                    v[s as usize] += d;
+                }
+            };
             let mut nc = nc;
             if let Some(md) = self.closed_form_model(e) {
                 // state columns in closed form: d(x_{t+1} - f)/dx = -df/dx (the nonlinear ones
@@ -773,7 +818,7 @@ impl ElementNlp {
                     for &k in cols[..nc].iter().filter(|&&k| k < nx) {
                         let sk = self.scale[ev[k] as usize];
                         for r in 0..nx {
-                            v[slot(r, k)] -= jx[r * nx + k] * sk * rs[r];
+                            add(r, k, -(jx[r * nx + k] * sk * rs[r]));
                         }
                     }
                     nc = retain(&mut cols[..nc], |k| k >= nx);
@@ -802,7 +847,7 @@ impl ElementNlp {
                         } else {
                             (0..nu).map(|j| bm[r * nu + j] * y[nx + j]).sum()
                         };
-                        v[slot(r, k)] -= d * sk * rs[r];
+                        add(r, k, -(d * sk * rs[r]));
                     }
                 }
                 nc = retain(&mut cols[..nc], |k| !(nx..=nx + nu).contains(&k));
@@ -819,10 +864,10 @@ impl ElementNlp {
                     let sk = self.scale[ev[k] as usize];
                     if k >= next {
                         let r = k - next;
-                        v[slot(r, k)] += sk * rs[r];
+                        add(r, k, sk * rs[r]);
                     } else if *ctrl == CtrlMap::Direct && k >= nx {
                         for r in 0..nx {
-                            v[slot(r, k)] -= bm[r * nu + (k - nx)] * sk * rs[r];
+                            add(r, k, -(bm[r * nu + (k - nx)] * sk * rs[r]));
                         }
                     }
                 }
@@ -841,7 +886,7 @@ impl ElementNlp {
                 kind.eval(&self.models, self.h, &yd[..nv], &mut out);
                 yd[k].eps = 0.0;
                 for r in 0..e.nrows as usize {
-                    v[slot(r, k)] += out[r].eps * rs[r];
+                    add(r, k, out[r].eps * rs[r]);
                 }
             }
         }
