@@ -601,6 +601,18 @@ impl Builder {
         let (mut evars, mut ejv, mut pairs, mut jslot) = (vec![], vec![], vec![], vec![]);
         let mut row_scale = vec![1.0; self.gl.len()];
         let input_b: Vec<Option<Vec<f64>>> = self.models.iter().map(|md| input_matrix(md, self.h)).collect();
+        // which state derivatives of a step can be nonzero (closed-form models, with drop_zeros)
+        let patterns: Vec<Option<(Vec<bool>, Vec<bool>)>> = self
+            .models
+            .iter()
+            .map(|md| {
+                if self.drop_zeros {
+                    md.state_patterns(self.h)
+                } else {
+                    None
+                }
+            })
+            .collect();
         for (kind, vars, row0, nrows, rs) in self.elements {
             assert!(vars.len() <= MAXV && nrows <= MAXR, "element too large");
             let hvars = kind.nonlinear_vars(&self.models, vars.len());
@@ -609,27 +621,29 @@ impl Builder {
             // MUMPS each element keeps its dense block, structural zeros included: measured
             // (callgrind, UW vehicles), dropping them shrinks MUMPS' arrowhead work but its
             // ordering then produces larger factors, 13% more instructions over the solves.
-            // With `drop_zeros` (for ldl) a dynamics step leaves out what its constant columns
-            // fix at zero: the off-diagonal of I in x_{t+1} and the rows where B is zero.
+            // With `drop_zeros` (for ldl) a dynamics step leaves out what the formulation fixes
+            // at zero: the off-diagonal of I in x_{t+1}, the rows where B is zero, and the
+            // state derivatives a closed-form model never has.
             let fixed_zero = |r: usize, k: usize| -> bool {
                 let Kind::Dynamics { plant, ctrl } = &kind else {
                     return false;
                 };
+                let md = &self.models[*plant];
+                let (nx, nu) = (md.nx(), md.nu());
+                if k < nx {
+                    return patterns[*plant].as_ref().is_some_and(|(jp, _)| !jp[r * nx + k]);
+                }
                 let Some(bm) = input_b[*plant].as_deref().filter(|_| self.drop_zeros) else {
                     return false;
                 };
-                let md = &self.models[*plant];
-                let (nx, nu) = (md.nx(), md.nu());
                 let next = nx + nu + usize::from(*ctrl == CtrlMap::Relaxed);
                 if k >= next {
                     r != k - next
                 } else if k >= nx + nu {
                     // the relaxed w column: -B v
                     (0..nu).all(|j| bm[r * nu + j] == 0.0)
-                } else if k >= nx {
-                    bm[r * nu + (k - nx)] == 0.0
                 } else {
-                    false
+                    bm[r * nu + (k - nx)] == 0.0
                 }
             };
             let js0 = jslot.len();
@@ -650,6 +664,14 @@ impl Builder {
                     let pk = kind.pair_kind(&self.models, a, b);
                     if pk == PairKind::Absent || (self.drop_zeros && pk == PairKind::Zero) {
                         continue;
+                    }
+                    if let Kind::Dynamics { plant, .. } = &kind
+                        && let Some((_, hp)) = &patterns[*plant]
+                    {
+                        let nx = self.models[*plant].nx();
+                        if a < nx && b < nx && !hp[a * nx + b] {
+                            continue;
+                        }
                     }
                     let (ga, gb) = (vars[a], vars[b]);
                     let key = (ga.max(gb), ga.min(gb));

@@ -547,6 +547,34 @@ impl Model {
         true
     }
 
+    /// Which entries of [`Model::state_jacobian`] and of [`Model::state_hessian`] (row-major,
+    /// nx x nx each) can be nonzero: the union of their nonzeros at two generic points (and
+    /// weights), which for these closed forms is exactly the set of entries they write. None
+    /// for the models without closed forms.
+    pub fn state_patterns(&self, h: f64) -> Option<(Vec<bool>, Vec<bool>)> {
+        // the closed forms are those of planar rotations: (c, s) come first
+        self.closed_form(h)?;
+        let nx = self.nx();
+        let (mut jp, mut hp) = (vec![false; nx * nx], vec![false; nx * nx]);
+        let (mut jac, mut hess) = (vec![0.0; nx * nx], vec![0.0; nx * nx]);
+        for (angle, size) in [(0.7f64, 1e-3), (1.9, 2e-3)] {
+            // (c, s) of the rotation, then small values that keep h pi / J far below 1
+            let mut x: Vec<f64> = (0..nx).map(|k| size * (1.0 + 0.37 * k as f64)).collect();
+            (x[0], x[1]) = (angle.cos(), angle.sin());
+            let w: Vec<f64> = (0..nx).map(|r| 0.5 + 300.0 * size * r as f64).collect();
+            if !self.state_jacobian(h, &x, &mut jac) || !self.state_hessian(h, &x, &w, &mut hess) {
+                return None;
+            }
+            if !jac.iter().chain(&hess).all(|v| v.is_finite()) {
+                return None;
+            }
+            for (p, v) in jp.iter_mut().zip(&jac).chain(hp.iter_mut().zip(&hess)) {
+                *p |= *v != 0.0;
+            }
+        }
+        Some((jp, hp))
+    }
+
     /// (h / J, index of pi) for the models with closed-form derivatives.
     fn closed_form(&self, h: f64) -> Option<(f64, usize)> {
         match self {
