@@ -40,6 +40,10 @@ pub struct Built {
 
 const INF: f64 = f64::INFINITY;
 
+/// Up to this many plants the `ldl` pattern also leaves out the Jacobian's fixed zeros (see
+/// [`build`]).
+pub const DROP_ZERO_ENTRIES_MAX_PLANTS: usize = 4;
+
 /// All k-subsets of 0..n in lexicographic order.
 pub fn subsets(n: usize, k: usize) -> Vec<Vec<usize>> {
     let mut out = vec![];
@@ -266,8 +270,15 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
             .iter()
             .map(|p| p.r.iter().zip(p.uscale()).map(|(r, u)| r * u * u).fold(0.0, f64::max))
             .fold(0.0, f64::max);
-    // our KKT solver profits from a sparser pattern, MUMPS' ordering did not (see Builder::build)
-    b.drop_zeros = ens.solver.uses_ldl(ens.plants.len());
+    // Our KKT solver profits from a sparser pattern, MUMPS' ordering did not (see
+    // Builder::build). Measured, stored blocks of L (Ipopt's INFO(9)) for fleets of M = 2 ... 8
+    // satellites: leaving out the zero Hessian pairs always helps (dense 66913 ... 445553,
+    // without them 56938 ... 375972); leaving out the zero Jacobian entries as well helps up
+    // to 4 plants (46888, 90009, 145005 for M = 2, 3, 4) and hurts from 5 on (AMD then orders
+    // worse: 240577 against 216751 at M = 5, 529810 against 375972 at M = 8).
+    let ldl = ens.solver.uses_ldl(ens.plants.len());
+    b.drop_zero_pairs = ldl;
+    b.drop_zero_entries = ldl && ens.plants.len() <= DROP_ZERO_ENTRIES_MAX_PLANTS;
     let nlp = b.build(obj_scale);
     Built {
         nlp,
@@ -663,7 +674,18 @@ mod tests {
         ] {
             let mut ens = scen(s);
             ens.n = 6;
-            let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();
+            if s == "quick_uw.toml" {
+                // six plants: beyond DROP_ZERO_ENTRIES_MAX_PLANTS only the Hessian pairs go
+                let more = ens.plants.clone();
+                for k in 0..2 {
+                    ens.plants.extend(more.iter().cloned().map(|mut p| {
+                        p.name = format!("{}x{k}", p.name);
+                        p
+                    }));
+                }
+            }
+            let mm = ens.plants.len();
+            let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| (0..mm).map(|i| t % mm == i).collect()).collect();
             for form in [Formulation::Relax, Formulation::Schedule(mask), Formulation::ZState] {
                 let mut nlp = [LinearSolver::Mumps, LinearSolver::Ldl].map(|ls| {
                     ens.solver.linear_solver = Some(ls);
@@ -694,7 +716,11 @@ mod tests {
                     assert!(sparse.keys().all(|k| full.contains_key(k)), "{s}: {what}");
                 }
                 if matches!(form, Formulation::Relax) {
-                    assert!(js.len() < jd.len(), "{s}: no Jacobian entry left out");
+                    if mm <= DROP_ZERO_ENTRIES_MAX_PLANTS {
+                        assert!(js.len() < jd.len(), "{s}: no Jacobian entry left out");
+                    } else {
+                        assert_eq!(js.len(), jd.len(), "{s}: Jacobian entries left out");
+                    }
                     if s.starts_with("quick_") {
                         assert!(hs.len() < hd.len(), "{s}: no Hessian entry left out");
                     }

@@ -542,9 +542,11 @@ pub struct Builder {
     gl: Vec<f64>,
     gu: Vec<f64>,
     elements: Vec<(Kind, Vec<usize>, usize, usize, Vec<f64>)>,
-    /// Leave the zeros the formulation fixes out of the Jacobian and Hessian patterns (see
+    /// Leave the Hessian pairs the formulation fixes at zero out of the pattern (see
     /// [`Builder::build`]).
-    pub drop_zeros: bool,
+    pub drop_zero_pairs: bool,
+    /// Leave the Jacobian entries the formulation fixes at zero out of the pattern.
+    pub drop_zero_entries: bool,
 }
 
 impl Builder {
@@ -559,7 +561,8 @@ impl Builder {
             gl: vec![],
             gu: vec![],
             elements: vec![],
-            drop_zeros: false,
+            drop_zero_pairs: false,
+            drop_zero_entries: false,
         }
     }
     /// Add `k` variables with scales and (physical) bounds; returns the first index.
@@ -601,17 +604,12 @@ impl Builder {
         let (mut evars, mut ejv, mut pairs, mut jslot) = (vec![], vec![], vec![], vec![]);
         let mut row_scale = vec![1.0; self.gl.len()];
         let input_b: Vec<Option<Vec<f64>>> = self.models.iter().map(|md| input_matrix(md, self.h)).collect();
-        // which state derivatives of a step can be nonzero (closed-form models, with drop_zeros)
+        // which state derivatives of a step can be nonzero (closed-form models)
+        let dropping = self.drop_zero_pairs || self.drop_zero_entries;
         let patterns: Vec<Option<(Vec<bool>, Vec<bool>)>> = self
             .models
             .iter()
-            .map(|md| {
-                if self.drop_zeros {
-                    md.state_patterns(self.h)
-                } else {
-                    None
-                }
-            })
+            .map(|md| if dropping { md.state_patterns(self.h) } else { None })
             .collect();
         for (kind, vars, row0, nrows, rs) in self.elements {
             assert!(vars.len() <= MAXV && nrows <= MAXR, "element too large");
@@ -621,19 +619,22 @@ impl Builder {
             // MUMPS each element keeps its dense block, structural zeros included: measured
             // (callgrind, UW vehicles), dropping them shrinks MUMPS' arrowhead work but its
             // ordering then produces larger factors, 13% more instructions over the solves.
-            // With `drop_zeros` (for ldl) a dynamics step leaves out what the formulation fixes
-            // at zero: the off-diagonal of I in x_{t+1}, the rows where B is zero, and the
-            // state derivatives a closed-form model never has.
+            // With `drop_zero_entries` (for ldl) a dynamics step leaves out what the
+            // formulation fixes at zero: the off-diagonal of I in x_{t+1}, the rows where B is
+            // zero, and the state derivatives a closed-form model never has.
             let fixed_zero = |r: usize, k: usize| -> bool {
                 let Kind::Dynamics { plant, ctrl } = &kind else {
                     return false;
                 };
+                if !self.drop_zero_entries {
+                    return false;
+                }
                 let md = &self.models[*plant];
                 let (nx, nu) = (md.nx(), md.nu());
                 if k < nx {
                     return patterns[*plant].as_ref().is_some_and(|(jp, _)| !jp[r * nx + k]);
                 }
-                let Some(bm) = input_b[*plant].as_deref().filter(|_| self.drop_zeros) else {
+                let Some(bm) = input_b[*plant].as_deref() else {
                     return false;
                 };
                 let next = nx + nu + usize::from(*ctrl == CtrlMap::Relaxed);
@@ -662,11 +663,13 @@ impl Builder {
             for (ia, &a) in hvars.iter().enumerate() {
                 for &b in &hvars[ia..] {
                     let pk = kind.pair_kind(&self.models, a, b);
-                    if pk == PairKind::Absent || (self.drop_zeros && pk == PairKind::Zero) {
+                    if pk == PairKind::Absent || (self.drop_zero_pairs && pk == PairKind::Zero) {
                         continue;
                     }
+                    // with drop_zero_pairs also the state pairs a closed-form step never has
                     if let Kind::Dynamics { plant, .. } = &kind
                         && let Some((_, hp)) = &patterns[*plant]
+                        && self.drop_zero_pairs
                     {
                         let nx = self.models[*plant].nx();
                         if a < nx && b < nx && !hp[a * nx + b] {
