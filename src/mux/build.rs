@@ -530,6 +530,32 @@ mod tests {
     use std::collections::HashMap;
     use std::path::Path;
 
+    /// The small scenarios the derivative tests run on (every model kind), at N = 6.
+    const SMALL: [&str; 4] = [
+        "quick_satellites.toml",
+        "quick_uw.toml",
+        "two_rigid_bodies.toml",
+        "two_linear_terminal.toml",
+    ];
+    fn small(name: &str) -> Ensemble {
+        let mut ens = scen(name);
+        ens.n = 6;
+        ens
+    }
+
+    /// [`small`] with a running state cost on the first plant (for its closed-form gradient),
+    /// and a schedule that alternates between the first two plants.
+    fn small_with_state_cost(name: &str) -> (Ensemble, Vec<Vec<bool>>) {
+        let mut ens = small(name);
+        ens.plants[0]
+            .q
+            .iter_mut()
+            .enumerate()
+            .for_each(|(k, q)| *q = 0.3 + k as f64);
+        let mask = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();
+        (ens, mask)
+    }
+
     fn scen(name: &str) -> Ensemble {
         crate::scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios").join(name)).unwrap()
     }
@@ -635,21 +661,8 @@ mod tests {
 
     #[test]
     fn derivatives_match_finite_differences_all_formulations() {
-        for s in [
-            "quick_satellites.toml",
-            "quick_uw.toml",
-            "two_rigid_bodies.toml",
-            "two_linear_terminal.toml",
-        ] {
-            let mut ens = scen(s);
-            ens.n = 6;
-            // a running state cost on the first plant, for its closed-form gradient
-            ens.plants[0]
-                .q
-                .iter_mut()
-                .enumerate()
-                .for_each(|(k, q)| *q = 0.3 + k as f64);
-            let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();
+        for s in SMALL {
+            let (ens, mask) = small_with_state_cost(s);
             for form in [
                 Formulation::ZState,
                 Formulation::Relax,
@@ -666,14 +679,8 @@ mod tests {
     #[test]
     fn patterns_for_ldl_leave_out_exactly_the_entries_that_stay_zero() {
         use crate::scenario::LinearSolver;
-        for s in [
-            "quick_satellites.toml",
-            "quick_uw.toml",
-            "two_rigid_bodies.toml",
-            "two_linear_terminal.toml",
-        ] {
-            let mut ens = scen(s);
-            ens.n = 6;
+        for s in SMALL {
+            let mut ens = small(s);
             if s == "quick_uw.toml" {
                 // six plants: beyond DROP_ZERO_ENTRIES_MAX_PLANTS only the Hessian pairs go
                 let more = ens.plants.clone();
@@ -734,21 +741,8 @@ mod tests {
         use crate::ipopt::Nlp;
         // satellites and vehicles: closed-form state derivatives; all four: the closed-form
         // control cost and relaxed w v entries
-        for s in [
-            "quick_satellites.toml",
-            "quick_uw.toml",
-            "two_rigid_bodies.toml",
-            "two_linear_terminal.toml",
-        ] {
-            let mut ens = scen(s);
-            ens.n = 6;
-            // a running state cost on the first plant, for its closed-form gradient
-            ens.plants[0]
-                .q
-                .iter_mut()
-                .enumerate()
-                .for_each(|(k, q)| *q = 0.3 + k as f64);
-            let mask: Vec<Vec<bool>> = (0..ens.n).map(|t| vec![t % 2 == 0, t % 2 == 1]).collect();
+        for s in SMALL {
+            let (ens, mask) = small_with_state_cost(s);
             for form in [
                 Formulation::Relax,
                 Formulation::Schedule(mask.clone()),
