@@ -25,6 +25,14 @@ pub trait Nlp {
     fn jac_structure(&self) -> (Vec<usize>, Vec<usize>);
     /// Lower-triangle Hessian sparsity (rows, cols) with row >= col.
     fn hess_structure(&self) -> (Vec<usize>, Vec<usize>);
+    /// Number of Jacobian entries (override to avoid building the structure for its length).
+    fn jac_nnz(&self) -> usize {
+        self.jac_structure().0.len()
+    }
+    /// Number of Hessian entries.
+    fn hess_nnz(&self) -> usize {
+        self.hess_structure().0.len()
+    }
     /// Objective value.
     fn f(&mut self, x: &[f64]) -> f64;
     /// Objective gradient.
@@ -395,8 +403,7 @@ impl LogTarget {
 /// Ipopt's problem object for `nlp`'s sizes, bounds and sparsity counts, with our callbacks;
 /// null when Ipopt refuses it; an error when a size does not fit Ipopt's index type.
 fn create_problem(nlp: &dyn Nlp) -> Result<sys::IpoptProblem, SetupError> {
-    let nj = nlp.jac_structure().0.len();
-    let nh = nlp.hess_structure().0.len();
+    let (nj, nh) = (nlp.jac_nnz(), nlp.hess_nnz());
     let sizes = [
         ("variables", nlp.n()),
         ("constraints", nlp.m()),

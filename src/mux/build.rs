@@ -758,8 +758,8 @@ mod tests {
                     .map(|(k, v)| v + 0.05 * (k as f64 * 0.7).cos())
                     .collect();
                 let lam: Vec<f64> = (0..hand.nlp.m()).map(|r| (r as f64 * 1.3).sin()).collect();
-                let nj = hand.nlp.jac_structure().0.len();
-                let nh = hand.nlp.hess_structure().0.len();
+                let nj = hand.nlp.jac_nnz();
+                let nh = hand.nlp.hess_nnz();
                 let (mut j1, mut j2, mut h1, mut h2) = (vec![0.0; nj], vec![0.0; nj], vec![0.0; nh], vec![0.0; nh]);
                 // twice: the second call takes the constant columns from the cache
                 for _ in 0..2 {

@@ -952,6 +952,12 @@ impl ipopt::Nlp for ElementNlp {
     fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
         (self.hess_rows.clone(), self.hess_cols.clone())
     }
+    fn jac_nnz(&self) -> usize {
+        self.jac_rows.len()
+    }
+    fn hess_nnz(&self) -> usize {
+        self.hess_rows.len()
+    }
     fn f(&mut self, x: &[f64]) -> f64 {
         let mut s = 0.0;
         let mut y = [0.0; MAXV];
