@@ -292,19 +292,14 @@ fn ipopt_options(ens: &Ensemble, time_limit: Option<f64>) -> Result<Vec<(String,
         ("max_iter".into(), OptValue::Int(s.max_iter.unwrap_or(3000))),
         ("mu_strategy".into(), OptValue::Str("adaptive".into())),
     ];
-    match s.uses_ldl(ens.plants.len()) {
-        true => o.push(("linear_solver".into(), OptValue::Str(crate::ipopt::LDL.into()))),
+    if s.uses_ldl(ens.plants.len()) {
+        o.push(("linear_solver".into(), OptValue::Str(crate::ipopt::LDL.into())));
+    } else {
         // MUMPS ordering, chosen from measurements (README, benchmark): QAMD keeps the time
         // per iteration linear in N for small fleets, where MUMPS' automatic choice grows
         // superlinearly; from 5 plants on, the automatic choice is several times faster
-        false => o.push((
-            "mumps_pivot_order".into(),
-            OptValue::Int(if ens.plants.len() <= crate::mux::pipeline::MUMPS_SMALL_FLEET {
-                6
-            } else {
-                7
-            }),
-        )),
+        let small = ens.plants.len() <= crate::mux::pipeline::MUMPS_SMALL_FLEET;
+        o.push(("mumps_pivot_order".into(), OptValue::Int(if small { 6 } else { 7 })));
     }
     if let Some(t) = time_limit.or(s.time_limit) {
         if !(t > 0.0 && t.is_finite()) {
