@@ -22,13 +22,31 @@ fn max_iter_ends_with_its_status_and_writes_the_iterate() {
     assert_eq!(meta["status"], "max_iter");
 }
 
+/// `--time-limit` reaches Ipopt's `max_cpu_time`, whose CPU clock mux-ocp reads at most once per
+/// millisecond (src/ipopt/clock.rs): a limit far below the relaxation's CPU time stops it early
+/// with the status `time_limit` and exit code 1; a generous one changes nothing.
 #[test]
 fn time_limit_ends_with_its_status() {
-    let t = Tmp::new("timelimit");
-    let p = with_solver(&t, "tl", "");
-    let o = solve(&p, &t.0, &["--json", "--quiet", "--time-limit", "0.001"]);
-    assert_eq!(code(&o), 1, "{}", stderr(&o));
-    assert_eq!(json(&o)["status"], "time_limit");
+    let t = Tmp::new("time-limit");
+    let s = scenario("two_uw_vehicles.toml");
+    let relax = |o: &std::process::Output| json(o)["phases"][0].clone();
+    let full = solve(
+        &s,
+        &t.path("a"),
+        &["--json", "--quiet", "--no-verify", "--time-limit", "100"],
+    );
+    assert_eq!(code(&full), 0, "{}", stderr(&full));
+    let all = relax(&full)["iterations"].as_u64().unwrap();
+    let cut = solve(
+        &s,
+        &t.path("b"),
+        &["--json", "--quiet", "--no-verify", "--time-limit", "0.005"],
+    );
+    assert_eq!(code(&cut), 1, "{}", stderr(&cut));
+    assert_eq!(json(&cut)["status"], "time_limit");
+    let r = relax(&cut);
+    assert_eq!(r["ipopt_status"], "MaximumCpuTimeExceeded");
+    assert!(r["iterations"].as_u64().unwrap() < all, "{r} vs {all} iterations");
 }
 
 #[test]
