@@ -22,7 +22,7 @@ pub fn plant_columns(p: &crate::scenario::Plant, with_w: bool) -> Vec<String> {
 
 /// Render the CSV text.
 pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
-    let mut out = String::new();
+    use std::fmt::Write;
     let with_w = traj.w.is_some();
     let mut head = vec!["step".to_string(), "time".into(), "active".into()];
     for p in &ens.plants {
@@ -30,46 +30,79 @@ pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
     }
     head.push("z1".into());
     head.push("z2".into());
+    let nn = traj.n();
+    // about 20 bytes a number: one allocation for the whole text
+    let mut out = String::with_capacity((nn + 2) * head.len() * 20);
     out.push_str(&head.join(","));
     out.push('\n');
-    let nn = traj.n();
     let z = crate::verify::primal::z_path(ens, traj);
+    let mut num = Num::default();
     for t in 0..=nn {
-        let mut row: Vec<String> = vec![t.to_string(), fmt(t as f64 * ens.h)];
-        row.push(if t < nn {
-            traj.active(t)
-                .iter()
-                .map(|&i| ens.plants[i].name.as_str())
-                .collect::<Vec<_>>()
-                .join("+")
-        } else {
-            String::new()
-        });
+        let _ = write!(out, "{t},");
+        num.push(&mut out, t as f64 * ens.h);
+        out.push(',');
+        if t < nn {
+            for (k, &i) in traj.active(t).iter().enumerate() {
+                if k > 0 {
+                    out.push('+');
+                }
+                out.push_str(&ens.plants[i].name);
+            }
+        }
         for (i, p) in ens.plants.iter().enumerate() {
             let x = &traj.x[i][t];
             let eo = p.model.euclid_offset();
-            row.extend(p.model.group_to_csv(x).into_iter().map(fmt));
-            for v in &x[eo..] {
-                row.push(fmt(*v));
+            for v in p.model.group_to_csv(x).into_iter().chain(x[eo..].iter().copied()) {
+                out.push(',');
+                num.push(&mut out, v);
             }
             for k in 0..p.model.nu() {
-                row.push(if t < nn { fmt(traj.u[i][t][k]) } else { String::new() });
+                out.push(',');
+                if t < nn {
+                    num.push(&mut out, traj.u[i][t][k]);
+                }
             }
             if let Some(w) = &traj.w {
-                row.push(if t < nn { fmt(w[i][t]) } else { String::new() });
+                out.push(',');
+                if t < nn {
+                    num.push(&mut out, w[i][t]);
+                }
             }
         }
-        row.push(fmt(z[t][0]));
-        row.push(fmt(z[t][1]));
-        out.push_str(&row.join(","));
+        for v in z[t] {
+            out.push(',');
+            num.push(&mut out, v);
+        }
         out.push('\n');
     }
     out
 }
 
-/// Shortest round-trip form (Rust's Display for f64 is exact and shortest).
+/// Writes floats in their shortest exact (round-trip) form: `0` for zero, otherwise the `ryu`
+/// crate's digits (`1.058e-5`, `45.0`; `NaN`, `inf`, `-inf` as Rust writes them). About 5x
+/// fewer instructions than `format!("{v}")` with its allocation per number (callgrind, the
+/// paper satellites' two CSV files: README, "Speed at scale").
+#[derive(Default)]
+pub struct Num {
+    buf: ryu::Buffer,
+}
+
+impl Num {
+    /// Append `v` to `out`.
+    pub fn push(&mut self, out: &mut String, v: f64) {
+        if v == 0.0 {
+            out.push('0');
+        } else {
+            out.push_str(self.buf.format(v));
+        }
+    }
+}
+
+/// `v` in the form [`Num::push`] writes.
 pub fn fmt(v: f64) -> String {
-    if v == 0.0 { "0".into() } else { format!("{v}") }
+    let mut s = String::new();
+    Num::default().push(&mut s, v);
+    s
 }
 
 /// What reading found besides the trajectory.
