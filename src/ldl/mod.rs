@@ -412,6 +412,24 @@ impl Kkt {
 
     #[inline(never)]
     fn numeric(&mut self, vals: &[f64]) -> Result<Stats, Failure> {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx() {
+            // SAFETY: the CPU has AVX
+            return unsafe { self.numeric_avx(vals) };
+        }
+        self.numeric_body(vals, false)
+    }
+
+    /// [`Kkt::numeric`] compiled for AVX (the block products of `column_update` in 256-bit
+    /// registers).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    unsafe fn numeric_avx(&mut self, vals: &[f64]) -> Result<Stats, Failure> {
+        self.numeric_body(vals, true)
+    }
+
+    #[inline(always)]
+    fn numeric_body(&mut self, vals: &[f64], avx: bool) -> Result<Stats, Failure> {
         let s = self.sym.as_ref().expect("analysed");
         let nb = s.nb;
         let w = &mut self.work;
@@ -468,13 +486,7 @@ impl Kkt {
                 let j = j as usize;
                 let w = z[j];
                 let (p0, p1) = (s.lp[j], s.lp[j] + lnz[j]);
-                for (&i, l) in s.li[p0..p1].iter().zip(&self.lx[p0..p1]) {
-                    let u = mul(l, &w);
-                    let zi = &mut z[i as usize];
-                    for q in 0..4 {
-                        zi[q] -= u[q];
-                    }
-                }
+                column_update(avx, z, &s.li[p0..p1], &self.lx[p0..p1], &w);
                 let lkj = transpose(&mul(&self.dinv[j], &w));
                 let u = mul(&lkj, &w);
                 for q in 0..4 {
@@ -511,6 +523,23 @@ impl Kkt {
 
     /// Solve `A x = b` in place with the last factorization.
     pub fn solve(&mut self, b: &mut [f64]) {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx() {
+            // SAFETY: the CPU has AVX
+            return unsafe { self.solve_avx(b) };
+        }
+        self.solve_body(b)
+    }
+
+    /// [`Kkt::solve`] compiled for AVX.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    unsafe fn solve_avx(&mut self, b: &mut [f64]) {
+        self.solve_body(b)
+    }
+
+    #[inline(always)]
+    fn solve_body(&mut self, b: &mut [f64]) {
         let Some(s) = self.sym.as_ref() else { return };
         let nb = s.nb;
         let x = &mut self.work.x;
@@ -547,6 +576,64 @@ impl Kkt {
             if sc[1] != NONE {
                 b[sc[1] as usize] = xv[1];
             }
+        }
+    }
+}
+
+/// Whether the CPU runs the AVX form of [`column_update`] (checked once, then a cached load).
+fn has_avx() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `z[i] -= L_ij w` for the entries `(i, L_ij)` of one column of L so far: the inner loop of
+/// the factorization (most of its time). With `avx` (the caller checked the CPU) each 2x2
+/// product runs in one 256-bit register; the lanes compute exactly `mul`'s sums of products in
+/// its order (no fused multiply-add), so both forms give the same bits.
+#[inline(always)]
+fn column_update(avx: bool, z: &mut [B], li: &[u32], lx: &[B], w: &B) {
+    #[cfg(target_arch = "x86_64")]
+    if avx {
+        // SAFETY: the caller checked that the CPU has AVX
+        unsafe { column_update_avx(z, li, lx, w) };
+        return;
+    }
+    let _ = avx;
+    for (&i, l) in li.iter().zip(lx) {
+        let u = mul(l, w);
+        let zi = &mut z[i as usize];
+        for q in 0..4 {
+            zi[q] -= u[q];
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline]
+unsafe fn column_update_avx(z: &mut [B], li: &[u32], lx: &[B], w: &B) {
+    use std::arch::x86_64::*;
+    // mul(l, w) = [l0 w0 + l1 w2, l0 w1 + l1 w3, l2 w0 + l3 w2, l2 w1 + l3 w3]
+    //           = [l0 l0 l2 l2] * [w0 w1 w0 w1] + [l1 l1 l3 l3] * [w2 w3 w2 w3]
+    let wa = _mm256_setr_pd(w[0], w[1], w[0], w[1]);
+    let wb = _mm256_setr_pd(w[2], w[3], w[2], w[3]);
+    for (&i, l) in li.iter().zip(lx) {
+        let zi = &mut z[i as usize];
+        // SAFETY: `l` and `zi` are [f64; 4]: 32 readable (and, for zi, writable) bytes
+        unsafe {
+            let lv = _mm256_loadu_pd(l.as_ptr());
+            let u = _mm256_add_pd(
+                _mm256_mul_pd(_mm256_permute_pd::<0b0000>(lv), wa),
+                _mm256_mul_pd(_mm256_permute_pd::<0b1111>(lv), wb),
+            );
+            let zv = _mm256_loadu_pd(zi.as_ptr());
+            _mm256_storeu_pd(zi.as_mut_ptr(), _mm256_sub_pd(zv, u));
         }
     }
 }
@@ -672,6 +759,44 @@ mod tests {
             let x = DVector::from_vec(x);
             let res = (&a * &x - &rhs).amax() / (a.amax() * x.amax() + rhs.amax());
             assert!(res < 1e-14, "seed {seed}: relative residual {res}");
+        }
+    }
+
+    /// The AVX and the portable forms of the factorization and the solve give the same bits
+    /// (the pipeline's outputs must not depend on the CPU it runs on).
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx_and_portable_forms_agree_bit_for_bit() {
+        if !has_avx() {
+            return;
+        }
+        for seed in [1, 5, 11] {
+            let (ri, ci, v, np, a) = kkt(12, seed);
+            let mut p = Kkt::new(a.nrows(), np, ri.clone(), ci.clone()).unwrap();
+            let mut q = Kkt::new(a.nrows(), np, ri, ci).unwrap();
+            p.sym = Some(p.analyse(&v));
+            q.sym = Some(q.analyse(&v));
+            let sp = p.numeric_body(&v, false).unwrap();
+            // SAFETY: has_avx() above
+            let sq = unsafe { q.numeric_avx(&v) }.unwrap();
+            assert_eq!(sp, sq);
+            let bits = |k: &Kkt| {
+                k.lx.iter()
+                    .chain(&k.dinv)
+                    .flatten()
+                    .map(|x| x.to_bits())
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(bits(&p), bits(&q), "seed {seed}: factors differ");
+            let mut xp: Vec<f64> = (0..a.nrows()).map(|i| (i as f64 * 0.37).sin()).collect();
+            let mut xq = xp.clone();
+            p.solve_body(&mut xp);
+            // SAFETY: as above
+            unsafe { q.solve_avx(&mut xq) };
+            assert!(
+                xp.iter().zip(&xq).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "seed {seed}: solves differ"
+            );
         }
     }
 
