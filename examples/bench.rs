@@ -1,6 +1,7 @@
-//! Benchmark (not a test): `cargo run --release --example bench [-- --quick] [-- --methods] [-- --floor] [-- --templates]`
+//! Benchmark (not a test): `cargo run --release --example bench [-- --quick] [-- --methods] [-- --floor] [-- --templates] [-- --linearity]`
 //! (`--floor`: only the floor table; `--templates`: only the relaxation Hessian A/B on the
-//! templates with degenerate weights)
+//! templates with degenerate weights; `--linearity`: only the interleaved N = 1,000 / 10,000 /
+//! 100,000 relaxations, which the full run ends with)
 //! (`--methods` adds the z-state NLP and the MPCC homotopy on the paper scenarios: minutes).
 //!
 //! Prints, per scenario and phase: Ipopt iterations, iterations with inertia corrections,
@@ -229,6 +230,47 @@ fn blas_in_use(bin: &Path) -> String {
 
 /// The relaxation Hessian, exact against auto, on the templates whose weights are degenerate
 /// (`mux-ocp init MODEL --plants M`, `relax_hessian` set in `[solver]`), whole pipeline runs.
+/// Time per relaxation iteration and step of the satellite pair at N = 1,000 / 10,000 / 100,000,
+/// the three sizes run in turn `rounds` times (`--method relax --no-verify`), so that each
+/// round's ratios compare runs made under the same machine load; then the median ratios.
+fn linearity(bin: &Path, dir: &Path, rounds: usize) {
+    let ns = [1000usize, 10000, 100000];
+    println!("\nLinearity: satellite pair, relaxation, us per iteration per step, sizes in turn\n");
+    println!("| round | N=1000 | N=10000 | N=100000 | 10000 / 1000 | 100000 / 10000 |");
+    println!("|---|---|---|---|---|---|");
+    let mut ratios: Vec<(f64, f64)> = vec![];
+    for r in 1..=rounds {
+        let mut per = [f64::NAN; 3];
+        for (k, &n) in ns.iter().enumerate() {
+            let p = dir.join(format!("lin_{n}.toml"));
+            std::fs::write(&p, sat_pair(n)).unwrap();
+            let (_, v, _, _) = run(bin, &p, &dir.join("out"), &["--method", "relax", "--no-verify"]);
+            let ph = &v["phases"][0];
+            let (w, it) = (ph["wall_seconds"].as_f64(), ph["iterations"].as_f64());
+            if let (Some(w), Some(it)) = (w, it)
+                && it > 0.0
+            {
+                per[k] = w / it / n as f64 * 1e6;
+            }
+        }
+        let rt = (per[1] / per[0], per[2] / per[1]);
+        ratios.push(rt);
+        println!(
+            "| {r} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
+            per[0], per[1], per[2], rt.0, rt.1
+        );
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    println!(
+        "| median | | | | {:.2} | {:.2} |",
+        median(ratios.iter().map(|r| r.0).collect()),
+        median(ratios.iter().map(|r| r.1).collect())
+    );
+}
+
 fn templates(bin: &Path, dir: &Path) {
     println!(
         "| template | relax_hessian | relaxation iterations | inertia corr. | convexified at | relaxation [s] | run wall [s] | objective | gap | verify |"
@@ -288,6 +330,7 @@ fn main() {
     let methods = std::env::args().any(|a| a == "--methods");
     let floor_only = std::env::args().any(|a| a == "--floor");
     let templates_only = std::env::args().any(|a| a == "--templates");
+    let linearity_only = std::env::args().any(|a| a == "--linearity");
     let bin = PathBuf::from(std::env::var("MUX_OCP_BIN").unwrap_or_else(|_| "target/release/mux-ocp".into()));
     assert!(
         bin.exists(),
@@ -326,6 +369,11 @@ fn main() {
     println!("BLAS behind MUMPS: {}\n", blas_in_use(&bin));
     if templates_only {
         templates(&bin, &dir);
+        let _ = std::fs::remove_dir_all(&dir);
+        return;
+    }
+    if linearity_only {
+        linearity(&bin, &dir, 3);
         let _ = std::fs::remove_dir_all(&dir);
         return;
     }
@@ -434,6 +482,9 @@ fn main() {
                 );
             }
         }
+    }
+    if !quick && !floor_only {
+        linearity(&bin, &dir, 3);
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
