@@ -238,13 +238,19 @@ fn linearity(bin: &Path, dir: &Path, rounds: usize) {
     println!("\nLinearity: satellite pair, relaxation, us per iteration per step, sizes in turn\n");
     println!("| round | N=1000 | N=10000 | N=100000 | 10000 / 1000 | 100000 / 10000 |");
     println!("|---|---|---|---|---|---|");
+    let files: Vec<PathBuf> = ns
+        .iter()
+        .map(|&n| {
+            let p = dir.join(format!("lin_{n}.toml"));
+            std::fs::write(&p, sat_pair(n)).unwrap();
+            p
+        })
+        .collect();
     let mut ratios: Vec<(f64, f64)> = vec![];
     for r in 1..=rounds {
         let mut per = [f64::NAN; 3];
-        for (k, &n) in ns.iter().enumerate() {
-            let p = dir.join(format!("lin_{n}.toml"));
-            std::fs::write(&p, sat_pair(n)).unwrap();
-            let (_, v, _, _) = run(bin, &p, &dir.join("out"), &["--method", "relax", "--no-verify"]);
+        for (k, (&n, p)) in ns.iter().zip(&files).enumerate() {
+            let (_, v, _, _) = run(bin, p, &dir.join("out"), &["--method", "relax", "--no-verify"]);
             let ph = &v["phases"][0];
             let (w, it) = (ph["wall_seconds"].as_f64(), ph["iterations"].as_f64());
             if let (Some(w), Some(it)) = (w, it)

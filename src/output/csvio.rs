@@ -98,13 +98,6 @@ impl Num {
     }
 }
 
-/// `v` in the form [`Num::push`] writes.
-pub fn fmt(v: f64) -> String {
-    let mut s = String::new();
-    Num::default().push(&mut s, v);
-    s
-}
-
 /// What reading found besides the trajectory.
 #[derive(Debug, Clone, Default)]
 pub struct CsvExtras {

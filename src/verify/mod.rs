@@ -212,7 +212,7 @@ impl Report {
 
     /// The adjoints CSV: step, per plant theta*, xi*, mu*, then switch_gain and switch_to.
     pub fn adjoints_csv(&self, ens: &Ensemble) -> String {
-        use crate::output::csvio::fmt;
+        use std::fmt::Write;
         let mut head = vec!["step".to_string()];
         for p in &ens.plants {
             let gd = p.model.group_dim();
@@ -230,17 +230,25 @@ impl Report {
         head.push("switch_to".into());
         let mut out = head.join(",") + "\n";
         let Some(a) = &self.adjoints else { return out };
+        let mut num = crate::output::csvio::Num::default();
         for t in 0..ens.n {
-            let mut row = vec![t.to_string()];
+            let _ = write!(out, "{t}");
             for i in 0..ens.plants.len() {
-                row.extend(a.theta[i][t].iter().map(|v| fmt(*v)));
-                row.extend(a.xi[i][t].iter().map(|v| fmt(*v)));
-                row.extend(a.mu[i][t].iter().map(|v| fmt(*v)));
+                for v in a.theta[i][t].iter().chain(&a.xi[i][t]).chain(&a.mu[i][t]) {
+                    out.push(',');
+                    num.push(&mut out, *v);
+                }
             }
+            out.push(',');
             let g = self.gains.get(t);
-            row.push(g.map(|g| fmt(g.gain)).unwrap_or_default());
-            row.push(g.map(|g| ens.plants[g.best].name.clone()).unwrap_or_default());
-            out += &(row.join(",") + "\n");
+            if let Some(g) = g {
+                num.push(&mut out, g.gain);
+            }
+            out.push(',');
+            if let Some(g) = g {
+                out.push_str(&ens.plants[g.best].name);
+            }
+            out.push('\n');
         }
         out
     }
