@@ -50,6 +50,7 @@ pub fn install() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     // SAFETY: the four functions match the MA27 prototypes of Ipopt's HSLLoader.h.
     ONCE.call_once(|| unsafe { sys::LSL_setMA27(ma27ad, ma27bd, ma27cd, ma27id) });
+    std::hint::black_box(super::blas::keep());
     #[cfg(ipopt_static)]
     std::hint::black_box(super::clock::keep());
 }

@@ -3,6 +3,7 @@
 //! `ApplicationReturnStatus`. No panic ever unwinds across the FFI boundary: a panic or a
 //! non-finite value inside a callback is reported to Ipopt as a failed evaluation.
 
+pub mod blas;
 #[cfg(ipopt_static)]
 pub mod clock;
 pub mod ma27;

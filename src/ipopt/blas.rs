@@ -1,0 +1,413 @@
+//! The four level-1 BLAS routines Ipopt's vector operations spend their time in, vectorized.
+//!
+//! Ipopt 3.11 does its vector arithmetic through the BLAS (`IpBlas.cpp`): `idamax` for every
+//! max-norm (convergence tests, the fraction-to-the-boundary rule), `dcopy` for every vector
+//! copy, `dscal` and `daxpy` for scaled sums. Debian's reference BLAS runs them one element at a
+//! time: 8-11% of a paper-satellite solve (`perf record`). When Ipopt is linked statically
+//! (build.rs) the linker binds its calls to these definitions instead; the shared libraries
+//! that call the same routines (MUMPS, LAPACK) find them here too, ahead of `libblas.so.3`.
+//!
+//! Each routine returns exactly what the reference BLAS returns, bit for bit, for every
+//! argument (negative and zero increments, NaN, infinities; only which NaN a NaN times a NaN
+//! gives may differ): `idamax` finds the largest |x_i|
+//! in 256-bit registers and then its first index (the reference's answer, NaN entries skipped
+//! as its `>` test skips them); `dscal` and `daxpy` do the same one multiply (and one add) per
+//! element as the reference, only several elements at a time; `dcopy` copies. The reductions
+//! whose result depends on the order of the additions (`ddot`, `dasum`, `dnrm2`) stay with the
+//! system BLAS, so no iterate of any solve changes. A unit test compares every routine with the
+//! system's `libblas.so.3`.
+
+use std::os::raw::c_int;
+
+/// Whether the CPU has AVX (checked once, then a cached load).
+fn has_avx() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Offset of element `i` of an `n`-vector with increment `inc` (Fortran's rule: a negative
+/// increment walks the array from its end).
+#[inline(always)]
+fn at(i: usize, n: usize, inc: isize) -> isize {
+    if inc >= 0 {
+        i as isize * inc
+    } else {
+        (n - 1 - i) as isize * -inc
+    }
+}
+
+/// `idamax`: 1-based index of the first entry of largest absolute value; 0 when `n < 1` or
+/// `incx < 1`.
+///
+/// # Safety
+/// Fortran BLAS contract: `x` holds `1 + (n - 1) * incx` readable values.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn idamax_(n: *const c_int, x: *const f64, incx: *const c_int) -> c_int {
+    // SAFETY: scalar arguments by pointer (Fortran convention)
+    let (n, incx) = unsafe { (*n, *incx) };
+    if n < 1 || incx < 1 {
+        return 0;
+    }
+    let n = n as usize;
+    if incx == 1 {
+        // SAFETY: n readable values (caller's contract)
+        let x = unsafe { std::slice::from_raw_parts(x, n) };
+        return (first_max_abs(x) + 1) as c_int;
+    }
+    let inc = incx as usize;
+    // SAFETY: as above, with the stride
+    let get = |i: usize| unsafe { x.add(i * inc).read() }.abs();
+    let mut best = 0;
+    let mut dmax = get(0);
+    for i in 1..n {
+        let v = get(i);
+        if v > dmax {
+            best = i;
+            dmax = v;
+        }
+    }
+    (best + 1) as c_int
+}
+
+/// 0-based index of the first entry of largest |x_i| of a nonempty slice, as the reference
+/// loop (`if |x_i| > max`) finds it: a NaN first entry wins, later NaN entries never do.
+fn first_max_abs(x: &[f64]) -> usize {
+    if x[0].is_nan() {
+        return 0;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if x.len() >= 16 && has_avx() {
+        // SAFETY: the CPU has AVX
+        let m = unsafe { max_abs_avx(x) };
+        // the first entry equal to the largest: m >= |x[0]| (x[0] is not NaN) is one of the
+        // |x_i|, or 0 = |x[0]|
+        return x.iter().position(|v| v.abs() == m).unwrap_or(0);
+    }
+    let mut best = 0;
+    let mut dmax = x[0].abs();
+    for (i, v) in x.iter().enumerate().skip(1) {
+        if v.abs() > dmax {
+            best = i;
+            dmax = v.abs();
+        }
+    }
+    best
+}
+
+/// Largest |x_i| over the entries that are not NaN (0 when none is larger).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn max_abs_avx(x: &[f64]) -> f64 {
+    use std::arch::x86_64::*;
+    let sign = _mm256_set1_pd(-0.0);
+    let mut acc = [_mm256_setzero_pd(); 4];
+    let chunks = x.chunks_exact(16);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (k, a) in acc.iter_mut().enumerate() {
+            // SAFETY: c has 16 values, 4k + 3 < 16
+            let v = _mm256_andnot_pd(sign, unsafe { _mm256_loadu_pd(c.as_ptr().add(4 * k)) });
+            // max_pd returns its second operand when either is NaN: NaN entries are skipped
+            *a = _mm256_max_pd(v, *a);
+        }
+    }
+    let a = _mm256_max_pd(_mm256_max_pd(acc[0], acc[1]), _mm256_max_pd(acc[2], acc[3]));
+    let mut lanes = [0.0; 4];
+    // SAFETY: 4 writable values
+    unsafe { _mm256_storeu_pd(lanes.as_mut_ptr(), a) };
+    let mut m = lanes.iter().fold(0.0f64, |m, &v| if v > m { v } else { m });
+    for v in rest {
+        if v.abs() > m {
+            m = v.abs();
+        }
+    }
+    m
+}
+
+/// `dcopy`: y <- x.
+///
+/// # Safety
+/// Fortran BLAS contract: `x` and `y` hold `1 + (n - 1) * |inc|` values, y writable, and do
+/// not overlap.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn dcopy_(n: *const c_int, x: *const f64, incx: *const c_int, y: *mut f64, incy: *const c_int) {
+    // SAFETY: scalar arguments by pointer
+    let (n, incx, incy) = unsafe { (*n, *incx, *incy) };
+    if n < 1 {
+        return;
+    }
+    let n = n as usize;
+    if incx == 1 && incy == 1 {
+        // SAFETY: n values each, not overlapping (caller's contract)
+        unsafe { std::ptr::copy_nonoverlapping(x, y, n) };
+        return;
+    }
+    let (ix, iy) = (incx as isize, incy as isize);
+    for i in 0..n {
+        // SAFETY: offsets inside the caller's arrays
+        unsafe { y.offset(at(i, n, iy)).write(x.offset(at(i, n, ix)).read()) };
+    }
+}
+
+/// `dscal`: x <- a x (nothing when `n < 1` or `incx < 1`).
+///
+/// # Safety
+/// Fortran BLAS contract: `x` holds `1 + (n - 1) * incx` writable values.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn dscal_(n: *const c_int, a: *const f64, x: *mut f64, incx: *const c_int) {
+    // SAFETY: scalar arguments by pointer
+    let (n, a, incx) = unsafe { (*n, *a, *incx) };
+    if n < 1 || incx < 1 {
+        return;
+    }
+    let n = n as usize;
+    if incx == 1 {
+        // SAFETY: n writable values
+        let x = unsafe { std::slice::from_raw_parts_mut(x, n) };
+        #[cfg(target_arch = "x86_64")]
+        if has_avx() {
+            // SAFETY: the CPU has AVX
+            unsafe { scal_avx(a, x) };
+            return;
+        }
+        scal(a, x);
+        return;
+    }
+    for i in 0..n {
+        // SAFETY: inside the caller's array
+        unsafe {
+            let p = x.add(i * incx as usize);
+            p.write(a * p.read());
+        }
+    }
+}
+
+#[inline(always)]
+fn scal(a: f64, x: &mut [f64]) {
+    for v in x {
+        *v *= a;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn scal_avx(a: f64, x: &mut [f64]) {
+    scal(a, x)
+}
+
+/// `daxpy`: y <- y + a x (nothing when `n < 1` or `a = 0`, as the reference).
+///
+/// # Safety
+/// Fortran BLAS contract: `x` and `y` hold `1 + (n - 1) * |inc|` values, y writable, and do
+/// not overlap.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn daxpy_(
+    n: *const c_int,
+    a: *const f64,
+    x: *const f64,
+    incx: *const c_int,
+    y: *mut f64,
+    incy: *const c_int,
+) {
+    // SAFETY: scalar arguments by pointer
+    let (n, a, incx, incy) = unsafe { (*n, *a, *incx, *incy) };
+    if n < 1 || a == 0.0 {
+        return;
+    }
+    let n = n as usize;
+    if incx == 1 && incy == 1 {
+        // SAFETY: n values each, not overlapping (caller's contract)
+        let (x, y) = unsafe { (std::slice::from_raw_parts(x, n), std::slice::from_raw_parts_mut(y, n)) };
+        #[cfg(target_arch = "x86_64")]
+        if has_avx() {
+            // SAFETY: the CPU has AVX
+            unsafe { axpy_avx(a, x, y) };
+            return;
+        }
+        axpy(a, x, y);
+        return;
+    }
+    let (ix, iy) = (incx as isize, incy as isize);
+    for i in 0..n {
+        // SAFETY: offsets inside the caller's arrays
+        unsafe {
+            let p = y.offset(at(i, n, iy));
+            p.write(p.read() + a * x.offset(at(i, n, ix)).read());
+        }
+    }
+}
+
+#[inline(always)]
+fn axpy(a: f64, x: &[f64], y: &mut [f64]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi += a * xi;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn axpy_avx(a: f64, x: &[f64], y: &mut [f64]) {
+    axpy(a, x, y)
+}
+
+/// Keeps these definitions in every link that includes the Ipopt binding (an unreferenced
+/// object of an rlib would be left out, and Ipopt would bind the system BLAS).
+pub fn keep() -> usize {
+    idamax_ as *const () as usize
+        ^ dcopy_ as *const () as usize
+        ^ dscal_ as *const () as usize
+        ^ daxpy_ as *const () as usize
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::ffi::CString;
+
+    type Idamax = unsafe extern "C" fn(*const c_int, *const f64, *const c_int) -> c_int;
+    type Dcopy = unsafe extern "C" fn(*const c_int, *const f64, *const c_int, *mut f64, *const c_int);
+    type Dscal = unsafe extern "C" fn(*const c_int, *const f64, *mut f64, *const c_int);
+    type Daxpy = unsafe extern "C" fn(*const c_int, *const f64, *const f64, *const c_int, *mut f64, *const c_int);
+
+    /// The system BLAS' own routines (the reference BLAS where Debian installed it), opened
+    /// beside ours.
+    fn system_blas() -> (Idamax, Dcopy, Dscal, Daxpy) {
+        let h = ["/usr/lib/x86_64-linux-gnu/blas/libblas.so.3", "libblas.so.3"]
+            .iter()
+            .map(|p| {
+                let c = CString::new(*p).unwrap();
+                // SAFETY: a valid C string; RTLD_LOCAL keeps its symbols out of the process'
+                unsafe { libc::dlopen(c.as_ptr(), libc::RTLD_NOW | libc::RTLD_LOCAL) }
+            })
+            .find(|h| !h.is_null())
+            .expect("no libblas.so.3 to compare with");
+        let sym = |name: &str| {
+            let c = CString::new(name).unwrap();
+            // SAFETY: a valid handle and C string
+            let p = unsafe { libc::dlsym(h, c.as_ptr()) };
+            assert!(!p.is_null(), "{name} missing from libblas.so.3");
+            p
+        };
+        // SAFETY: the BLAS prototypes of these four routines
+        unsafe {
+            (
+                std::mem::transmute::<*mut libc::c_void, Idamax>(sym("idamax_")),
+                std::mem::transmute::<*mut libc::c_void, Dcopy>(sym("dcopy_")),
+                std::mem::transmute::<*mut libc::c_void, Dscal>(sym("dscal_")),
+                std::mem::transmute::<*mut libc::c_void, Daxpy>(sym("daxpy_")),
+            )
+        }
+    }
+
+    /// Vectors with ties, zeros, signed zeros, infinities and NaN in various places.
+    fn vectors(len: usize, seed: u64) -> Vec<Vec<f64>> {
+        let mut s = seed;
+        let mut rnd = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let base: Vec<f64> = (0..len).map(|_| 4.0 * rnd() - 2.0).collect();
+        let mut out = vec![base.clone(), vec![0.0; len], vec![-0.0; len]];
+        for special in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 2.0, -2.0, 1e-310] {
+            for pos in [0, len / 2, len.saturating_sub(1)] {
+                let mut v = base.clone();
+                if len > 0 {
+                    v[pos] = special;
+                    // a tie with a later entry
+                    if pos + 3 < len {
+                        v[pos + 3] = -special;
+                    }
+                }
+                out.push(v);
+            }
+        }
+        out
+    }
+
+    /// Bit for bit, except that any NaN equals any NaN (which of two NaN operands a product
+    /// passes on depends on the compiler's operand order, not on the arithmetic).
+    fn same(a: &[f64], b: &[f64]) -> bool {
+        a.len() == b.len()
+            && a.iter()
+                .zip(b)
+                .all(|(x, y)| x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()))
+    }
+
+    #[test]
+    fn every_routine_returns_the_system_blas_bits() {
+        let (r_idamax, r_dcopy, r_dscal, r_daxpy) = system_blas();
+        let mut cases = 0;
+        for len in [0usize, 1, 2, 3, 5, 15, 16, 17, 33, 64, 1000] {
+            for (k, x) in vectors(len.max(1) * 3, 7 + len as u64).iter().enumerate() {
+                let y0: Vec<f64> = vectors(len.max(1) * 3, 99 + len as u64)[k % 3].clone();
+                for inc in [1, 2, 3, -1, -2, 0] {
+                    let n = len as c_int;
+                    // enough entries for n values at |inc|
+                    let need = if n > 0 {
+                        1 + (len - 1) * (inc as isize).unsigned_abs()
+                    } else {
+                        0
+                    };
+                    if need > x.len() {
+                        continue;
+                    }
+                    cases += 1;
+                    // SAFETY: x holds `need` values
+                    let (a, b) = unsafe { (idamax_(&n, x.as_ptr(), &inc), r_idamax(&n, x.as_ptr(), &inc)) };
+                    assert_eq!(a, b, "idamax n {n} inc {inc} case {k}");
+                    for alpha in [0.0, 1.0, -0.5, 3.0e-7, f64::NAN] {
+                        let (mut p, mut q) = (x.clone(), x.clone());
+                        // SAFETY: as above, writable
+                        unsafe {
+                            dscal_(&n, &alpha, p.as_mut_ptr(), &inc);
+                            r_dscal(&n, &alpha, q.as_mut_ptr(), &inc);
+                        }
+                        assert!(same(&p, &q), "dscal n {n} inc {inc} a {alpha} case {k}");
+                        for incy in [1, -1, 2] {
+                            let needy = if n > 0 {
+                                1 + (len - 1) * (incy as isize).unsigned_abs()
+                            } else {
+                                0
+                            };
+                            if needy > y0.len() {
+                                continue;
+                            }
+                            let (mut p, mut q) = (y0.clone(), y0.clone());
+                            // SAFETY: x holds `need`, y `needy` values; separate arrays
+                            unsafe {
+                                daxpy_(&n, &alpha, x.as_ptr(), &inc, p.as_mut_ptr(), &incy);
+                                r_daxpy(&n, &alpha, x.as_ptr(), &inc, q.as_mut_ptr(), &incy);
+                            }
+                            assert!(same(&p, &q), "daxpy n {n} incx {inc} incy {incy} a {alpha} case {k}");
+                            let (mut p, mut q) = (y0.clone(), y0.clone());
+                            // SAFETY: as above
+                            unsafe {
+                                dcopy_(&n, x.as_ptr(), &inc, p.as_mut_ptr(), &incy);
+                                r_dcopy(&n, x.as_ptr(), &inc, q.as_mut_ptr(), &incy);
+                            }
+                            assert!(same(&p, &q), "dcopy n {n} incx {inc} incy {incy} case {k}");
+                        }
+                    }
+                }
+            }
+        }
+        assert!(cases > 500, "{cases} cases");
+    }
+
+    #[test]
+    fn ipopt_binds_these_routines() {
+        // the process' own `idamax_` (what Ipopt and MUMPS call) is this module's
+        let c = CString::new("idamax_").unwrap();
+        // SAFETY: RTLD_DEFAULT lookup of a C string
+        let p = unsafe { libc::dlsym(libc::RTLD_DEFAULT, c.as_ptr()) };
+        assert_eq!(p as usize, idamax_ as *const () as usize);
+    }
+}
