@@ -526,11 +526,9 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         "verify": report,
         "version": env!("CARGO_PKG_VERSION"),
     });
-    let write = |p: &Path, s: &str| {
-        output::write_atomic(p, s.as_bytes()).map_err(|e| input(format!("{}: cannot write: {e}", p.display())))
-    };
-    // An interrupted run writes its iterate under a separate name, so a complete earlier
+    // An interrupted run writes its iterate under separate names, so a complete earlier
     // result of the same scenario is never replaced by a partial one.
+    let part = if interrupted { ".interrupted" } else { "" };
     let (csv_path, json_path) = if interrupted {
         (
             a.out_dir.join(format!("{st}.interrupted.csv")),
@@ -540,18 +538,22 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         (csv_path, json_path)
     };
     summary["trajectory"] = json!(csv_path.display().to_string());
+    let mut outputs: Vec<(PathBuf, String)> = vec![];
     if let Some(r) = &res.relaxed
         && method != "relax"
     {
-        let p = a.out_dir.join(format!("{st}.relaxed.csv"));
-        write(&p, &csvio::to_csv(&ens, r))?;
+        let p = a.out_dir.join(format!("{st}{part}.relaxed.csv"));
         relaxed_path = Some(p.display().to_string());
+        outputs.push((p, csvio::to_csv(&ens, r)));
     }
     summary["relaxed_trajectory"] = json!(relaxed_path);
-    write(&csv_path, &csvio::to_csv(&ens, &res.traj))?;
+    outputs.push((csv_path.clone(), csvio::to_csv(&ens, &res.traj)));
     let mut meta = summary.clone();
     meta["scenario_toml"] = json!(ens.text);
-    write(&json_path, &serde_json::to_string_pretty(&meta).unwrap_or_default())?;
+    outputs.push((
+        json_path.clone(),
+        serde_json::to_string_pretty(&meta).unwrap_or_default(),
+    ));
     let mut figures = vec![];
     if a.plot {
         match output::plot::plot_all(&ens, &res.traj, None, &a.out_dir, &st) {
@@ -559,10 +561,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             Err(e) => eprintln!("mux-ocp: plot failed: {e}"),
         }
     }
-    let report_path = a.out_dir.join(format!(
-        "{st}{}.report.md",
-        if interrupted { ".interrupted" } else { "" }
-    ));
+    let report_path = a.out_dir.join(format!("{st}{part}.report.md"));
     if let Some(r) = &report {
         let names: Vec<String> = figures
             .iter()
@@ -572,8 +571,13 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        write(&report_path, &r.markdown(&ens, &traj_name, Some(&summary), &names))?;
+        outputs.push((
+            report_path.clone(),
+            r.markdown(&ens, &traj_name, Some(&summary), &names),
+        ));
     }
+    let files: Vec<(&Path, &[u8])> = outputs.iter().map(|(p, s)| (p.as_path(), s.as_bytes())).collect();
+    output::write_atomic_all(&files).map_err(|(p, e)| input(format!("{}: cannot write: {e}", p.display())))?;
     if !a.quiet {
         if let Some(r) = &report {
             eprint!("{}", r.text());
