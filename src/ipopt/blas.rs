@@ -1,4 +1,5 @@
-//! The four level-1 BLAS routines Ipopt's vector operations spend their time in, vectorized.
+//! The level-1 BLAS routines Ipopt calls; the four its vector operations spend their time in
+//! vectorized.
 //!
 //! Ipopt 3.11 does its vector arithmetic through the BLAS (`IpBlas.cpp`): `idamax` for every
 //! max-norm (convergence tests, the fraction-to-the-boundary rule), `dcopy` for every vector
@@ -13,9 +14,10 @@
 //! in 256-bit registers and then its first index (the reference's answer, NaN entries skipped
 //! as its `>` test skips them); `dscal` and `daxpy` do the same one multiply (and one add) per
 //! element as the reference, only several elements at a time; `dcopy` copies. The reductions
-//! whose result depends on the order of the additions (`ddot`, `dasum`, `dnrm2`) stay with the
-//! system BLAS, so no iterate of any solve changes. A unit test compares every routine with the
-//! system's `libblas.so.3`.
+//! whose result depends on the order of the additions (`ddot`, `dasum`, `dnrm2`) are here too
+//! (with [`super::lazy`] no `libblas.so.3` is linked) but add in the reference's order, one
+//! element after the other, at its speed. So no iterate of any solve changes; a unit test
+//! compares every routine with the system's `libblas.so.3`.
 
 use std::os::raw::c_int;
 
@@ -256,10 +258,129 @@ unsafe fn axpy_avx(a: f64, x: &[f64], y: &mut [f64]) {
     axpy(a, x, y)
 }
 
+/// `ddot`: x . y, summed in the reference's order (one element after the other), so the
+/// result has its bits.
+///
+/// # Safety
+/// Fortran BLAS contract: `x` and `y` hold `1 + (n - 1) * |inc|` values.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn ddot_(
+    n: *const c_int,
+    x: *const f64,
+    incx: *const c_int,
+    y: *const f64,
+    incy: *const c_int,
+) -> f64 {
+    // SAFETY: scalar arguments by pointer
+    let (n, incx, incy) = unsafe { (*n, *incx, *incy) };
+    if n < 1 {
+        return 0.0;
+    }
+    let n = n as usize;
+    let mut s = 0.0;
+    if incx == 1 && incy == 1 {
+        // SAFETY: n values each
+        let (x, y) = unsafe { (std::slice::from_raw_parts(x, n), std::slice::from_raw_parts(y, n)) };
+        for (a, b) in x.iter().zip(y) {
+            s += a * b;
+        }
+        return s;
+    }
+    let (ix, iy) = (incx as isize, incy as isize);
+    for i in 0..n {
+        // SAFETY: offsets inside the caller's arrays
+        s += unsafe { x.offset(at(i, n, ix)).read() * y.offset(at(i, n, iy)).read() };
+    }
+    s
+}
+
+/// `dasum`: the sum of |x_i| in the reference's order; 0 when `n < 1` or `incx < 1`.
+///
+/// # Safety
+/// Fortran BLAS contract: `x` holds `1 + (n - 1) * incx` values.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn dasum_(n: *const c_int, x: *const f64, incx: *const c_int) -> f64 {
+    // SAFETY: scalar arguments by pointer
+    let (n, incx) = unsafe { (*n, *incx) };
+    if n < 1 || incx < 1 {
+        return 0.0;
+    }
+    let mut s = 0.0;
+    for i in 0..n as usize {
+        // SAFETY: inside the caller's array
+        s += unsafe { x.add(i * incx as usize).read() }.abs();
+    }
+    s
+}
+
+/// `dnrm2`: the Euclidean norm by Blue's algorithm with the reference's three accumulators
+/// (sums of squares of the small entries scaled up, of the big ones scaled down, of the rest
+/// as they are; Anderson 2017, the reference BLAS since LAPACK 3.10), in its order.
+///
+/// # Safety
+/// Fortran BLAS contract: `x` holds `1 + (n - 1) * |incx|` values.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn dnrm2_(n: *const c_int, x: *const f64, incx: *const c_int) -> f64 {
+    // SAFETY: scalar arguments by pointer
+    let (n, incx) = unsafe { (*n, *incx) };
+    if n < 1 {
+        return 0.0;
+    }
+    let n = n as usize;
+    // Blue's constants for IEEE doubles: thresholds 2^-511 and 2^486, scalings 2^537 and
+    // 2^-538 (radix 2, exponents -1021..1024, 53 digits)
+    let tsml = 2f64.powi(-511);
+    let tbig = 2f64.powi(486);
+    let ssml = 2f64.powi(537);
+    let sbig = 2f64.powi(-538);
+    let (mut asml, mut amed, mut abig) = (0.0f64, 0.0f64, 0.0f64);
+    let mut notbig = true;
+    let inc = incx as isize;
+    for i in 0..n {
+        // SAFETY: inside the caller's array
+        let ax = unsafe { x.offset(at(i, n, inc)).read() }.abs();
+        if ax > tbig {
+            let y = ax * sbig;
+            abig += y * y;
+            notbig = false;
+        } else if ax < tsml {
+            if notbig {
+                let y = ax * ssml;
+                asml += y * y;
+            }
+        } else {
+            amed += ax * ax;
+        }
+    }
+    let used = |a: f64| a > 0.0 || a > f64::MAX || a.is_nan();
+    let (scl, sumsq) = if abig > 0.0 {
+        if used(amed) {
+            abig += (amed * sbig) * sbig;
+        }
+        (1.0 / sbig, abig)
+    } else if asml > 0.0 {
+        if used(amed) {
+            let amed = amed.sqrt();
+            let asml = asml.sqrt() / ssml;
+            let (ymin, ymax) = if asml > amed { (amed, asml) } else { (asml, amed) };
+            let r = ymin / ymax;
+            (1.0, ymax * ymax * (1.0 + r * r))
+        } else {
+            (1.0 / ssml, asml)
+        }
+    } else {
+        (1.0, amed)
+    };
+    scl * sumsq.sqrt()
+}
+
 /// Keeps these definitions in every link that includes the Ipopt binding (an unreferenced
 /// object of an rlib would be left out, and Ipopt would bind the system BLAS).
 pub fn keep() -> usize {
     idamax_ as *const () as usize
+        ^ ddot_ as *const () as usize
+        ^ dnrm2_ as *const () as usize
+        ^ dasum_ as *const () as usize
         ^ dcopy_ as *const () as usize
         ^ dscal_ as *const () as usize
         ^ daxpy_ as *const () as usize
@@ -274,10 +395,22 @@ mod tests {
     type Dcopy = unsafe extern "C" fn(*const c_int, *const f64, *const c_int, *mut f64, *const c_int);
     type Dscal = unsafe extern "C" fn(*const c_int, *const f64, *mut f64, *const c_int);
     type Daxpy = unsafe extern "C" fn(*const c_int, *const f64, *const f64, *const c_int, *mut f64, *const c_int);
+    type Ddot = unsafe extern "C" fn(*const c_int, *const f64, *const c_int, *const f64, *const c_int) -> f64;
+    type Dnrm = unsafe extern "C" fn(*const c_int, *const f64, *const c_int) -> f64;
+
+    struct System {
+        idamax: Idamax,
+        dcopy: Dcopy,
+        dscal: Dscal,
+        daxpy: Daxpy,
+        ddot: Ddot,
+        dnrm2: Dnrm,
+        dasum: Dnrm,
+    }
 
     /// The system BLAS' own routines (the reference BLAS where Debian installed it), opened
     /// beside ours.
-    fn system_blas() -> (Idamax, Dcopy, Dscal, Daxpy) {
+    fn system_blas() -> System {
         let h = ["/usr/lib/x86_64-linux-gnu/blas/libblas.so.3", "libblas.so.3"]
             .iter()
             .map(|p| {
@@ -294,14 +427,17 @@ mod tests {
             assert!(!p.is_null(), "{name} missing from libblas.so.3");
             p
         };
-        // SAFETY: the BLAS prototypes of these four routines
+        // SAFETY: the BLAS prototypes of these routines
         unsafe {
-            (
-                std::mem::transmute::<*mut libc::c_void, Idamax>(sym("idamax_")),
-                std::mem::transmute::<*mut libc::c_void, Dcopy>(sym("dcopy_")),
-                std::mem::transmute::<*mut libc::c_void, Dscal>(sym("dscal_")),
-                std::mem::transmute::<*mut libc::c_void, Daxpy>(sym("daxpy_")),
-            )
+            System {
+                idamax: std::mem::transmute::<*mut libc::c_void, Idamax>(sym("idamax_")),
+                dcopy: std::mem::transmute::<*mut libc::c_void, Dcopy>(sym("dcopy_")),
+                dscal: std::mem::transmute::<*mut libc::c_void, Dscal>(sym("dscal_")),
+                daxpy: std::mem::transmute::<*mut libc::c_void, Daxpy>(sym("daxpy_")),
+                ddot: std::mem::transmute::<*mut libc::c_void, Ddot>(sym("ddot_")),
+                dnrm2: std::mem::transmute::<*mut libc::c_void, Dnrm>(sym("dnrm2_")),
+                dasum: std::mem::transmute::<*mut libc::c_void, Dnrm>(sym("dasum_")),
+            }
         }
     }
 
@@ -316,7 +452,20 @@ mod tests {
         };
         let base: Vec<f64> = (0..len).map(|_| 4.0 * rnd() - 2.0).collect();
         let mut out = vec![base.clone(), vec![0.0; len], vec![-0.0; len]];
-        for special in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 2.0, -2.0, 1e-310] {
+        // around Blue's thresholds (2^-511 ~ 1.5e-154, 2^486 ~ 2.5e146) and subnormal
+        for special in [
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            2.0,
+            -2.0,
+            1e-310,
+            1e-160,
+            3e-154,
+            1e145,
+            1e150,
+            1e300,
+        ] {
             for pos in [0, len / 2, len.saturating_sub(1)] {
                 let mut v = base.clone();
                 if len > 0 {
@@ -343,7 +492,9 @@ mod tests {
 
     #[test]
     fn every_routine_returns_the_system_blas_bits() {
-        let (r_idamax, r_dcopy, r_dscal, r_daxpy) = system_blas();
+        let sys = system_blas();
+        let (r_idamax, r_dcopy, r_dscal, r_daxpy) = (sys.idamax, sys.dcopy, sys.dscal, sys.daxpy);
+        let bits = |a: f64, b: f64| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan());
         let mut cases = 0;
         for len in [0usize, 1, 2, 3, 5, 15, 16, 17, 33, 64, 1000] {
             for (k, x) in vectors(len.max(1) * 3, 7 + len as u64).iter().enumerate() {
@@ -363,6 +514,12 @@ mod tests {
                     // SAFETY: x holds `need` values
                     let (a, b) = unsafe { (idamax_(&n, x.as_ptr(), &inc), r_idamax(&n, x.as_ptr(), &inc)) };
                     assert_eq!(a, b, "idamax n {n} inc {inc} case {k}");
+                    // SAFETY: as above
+                    let (a, b) = unsafe { (dnrm2_(&n, x.as_ptr(), &inc), (sys.dnrm2)(&n, x.as_ptr(), &inc)) };
+                    assert!(bits(a, b), "dnrm2 n {n} inc {inc} case {k}: {a:e} vs {b:e}");
+                    // SAFETY: as above
+                    let (a, b) = unsafe { (dasum_(&n, x.as_ptr(), &inc), (sys.dasum)(&n, x.as_ptr(), &inc)) };
+                    assert!(bits(a, b), "dasum n {n} inc {inc} case {k}: {a:e} vs {b:e}");
                     for alpha in [0.0, 1.0, -0.5, 3.0e-7, f64::NAN] {
                         let (mut p, mut q) = (x.clone(), x.clone());
                         // SAFETY: as above, writable
@@ -394,6 +551,14 @@ mod tests {
                                 r_dcopy(&n, x.as_ptr(), &inc, q.as_mut_ptr(), &incy);
                             }
                             assert!(same(&p, &q), "dcopy n {n} incx {inc} incy {incy} case {k}");
+                            // SAFETY: x holds `need`, y0 `needy` values
+                            let (a, b) = unsafe {
+                                (
+                                    ddot_(&n, x.as_ptr(), &inc, y0.as_ptr(), &incy),
+                                    (sys.ddot)(&n, x.as_ptr(), &inc, y0.as_ptr(), &incy),
+                                )
+                            };
+                            assert!(bits(a, b), "ddot n {n} incx {inc} incy {incy} case {k}: {a:e} vs {b:e}");
                         }
                     }
                 }

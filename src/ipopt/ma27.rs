@@ -51,6 +51,8 @@ pub fn install() {
     // SAFETY: the four functions match the MA27 prototypes of Ipopt's HSLLoader.h.
     ONCE.call_once(|| unsafe { sys::LSL_setMA27(ma27ad, ma27bd, ma27cd, ma27id) });
     std::hint::black_box(super::blas::keep());
+    #[cfg(ipopt_lazy)]
+    std::hint::black_box(super::lazy::keep());
     #[cfg(ipopt_static)]
     std::hint::black_box(super::clock::keep());
 }

@@ -6,6 +6,8 @@
 pub mod blas;
 #[cfg(ipopt_static)]
 pub mod clock;
+#[cfg(ipopt_lazy)]
+pub mod lazy;
 pub mod ma27;
 pub mod sys;
 
@@ -180,6 +182,8 @@ pub enum SetupError {
     LogFile(String),
     /// A size exceeds Ipopt's 32-bit indices.
     TooLarge(String),
+    /// A shared library the solve needs (MUMPS) cannot be opened.
+    Library(String),
 }
 
 impl std::fmt::Display for SetupError {
@@ -189,6 +193,7 @@ impl std::fmt::Display for SetupError {
             SetupError::Create => write!(f, "Ipopt could not create the problem"),
             SetupError::LogFile(s) => write!(f, "Ipopt could not open log file {s}"),
             SetupError::TooLarge(s) => write!(f, "the NLP is too large for Ipopt's 32-bit indices: {s}"),
+            SetupError::Library(s) => write!(f, "{s}"),
         }
     }
 }
@@ -702,6 +707,16 @@ pub fn solve(
         if !set(k, v) {
             return Err(SetupError::BadOption(format!("`{k}` = {v:?}")));
         }
+    }
+    // MUMPS is Ipopt's default and opened at its first use (lazy.rs): a missing library is this
+    // solve's error, before Ipopt starts
+    #[cfg(ipopt_lazy)]
+    if !ldl
+        && options
+            .iter()
+            .all(|(k, v)| k != "linear_solver" || matches!(v, OptValue::Str(x) if x == "mumps"))
+    {
+        lazy::ensure_mumps().map_err(SetupError::Library)?;
     }
     ma27::prepare(m);
     if let Some(f) = &log.part() {
