@@ -531,11 +531,69 @@ impl Kkt {
         self.solve_body(b)
     }
 
-    /// [`Kkt::solve`] compiled for AVX.
+    /// [`Kkt::solve`] in 256-bit registers: each 2x2 block times a 2-vector is one product of
+    /// four lanes and one horizontal (forward, D) or vertical (backward) sum of two, the same
+    /// products summed in the same order as [`Kkt::solve_body`] (no fused multiply-add), so
+    /// both give the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx")]
     unsafe fn solve_avx(&mut self, b: &mut [f64]) {
-        self.solve_body(b)
+        use std::arch::x86_64::*;
+        let Some(s) = self.sym.as_ref() else { return };
+        let nb = s.nb;
+        let x = &mut self.work.x;
+        x.clear();
+        x.extend(
+            s.scal
+                .iter()
+                .map(|sc| [b[sc[0] as usize], if sc[1] == NONE { 0.0 } else { b[sc[1] as usize] }]),
+        );
+        // the analysis made every row index of L a block index below nb
+        debug_assert!(s.li.iter().all(|&i| (i as usize) < nb));
+        let xp = x.as_mut_ptr() as *mut f64;
+        for j in 0..nb {
+            // SAFETY: j < nb = x.len(); the entries' rows i < nb (checked above)
+            unsafe {
+                let xj = _mm256_broadcast_pd(&*(xp.add(2 * j) as *const __m128d));
+                for k in s.lp[j]..s.lp[j + 1] {
+                    let i = *s.li.get_unchecked(k) as usize;
+                    let xi = xp.add(2 * i);
+                    _mm_storeu_pd(
+                        xi,
+                        _mm_sub_pd(_mm_loadu_pd(xi), block_times(self.lx.get_unchecked(k), xj)),
+                    );
+                }
+            }
+        }
+        for j in 0..nb {
+            // SAFETY: j < nb
+            unsafe {
+                let xj = _mm256_broadcast_pd(&*(xp.add(2 * j) as *const __m128d));
+                _mm_storeu_pd(xp.add(2 * j), block_times(&self.dinv[j], xj));
+            }
+        }
+        for j in (0..nb).rev() {
+            // SAFETY: as in the forward pass
+            unsafe {
+                let mut xj = _mm_loadu_pd(xp.add(2 * j));
+                for k in s.lp[j]..s.lp[j + 1] {
+                    let i = *s.li.get_unchecked(k) as usize;
+                    let xi = xp.add(2 * i);
+                    // [l0 xi0 + l2 xi1, l1 xi0 + l3 xi1]: lanes [xi0 xi0 | xi1 xi1], halves added
+                    let a =
+                        _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(_mm_set1_pd(*xi)), _mm_set1_pd(*xi.add(1)));
+                    let p = _mm256_mul_pd(_mm256_loadu_pd(self.lx.get_unchecked(k).as_ptr()), a);
+                    xj = _mm_sub_pd(xj, _mm_add_pd(_mm256_castpd256_pd128(p), _mm256_extractf128_pd::<1>(p)));
+                }
+                _mm_storeu_pd(xp.add(2 * j), xj);
+            }
+        }
+        for (sc, xv) in s.scal.iter().zip(x.iter()) {
+            b[sc[0] as usize] = xv[0];
+            if sc[1] != NONE {
+                b[sc[1] as usize] = xv[1];
+            }
+        }
     }
 
     #[inline(always)]
@@ -612,6 +670,18 @@ fn column_update(avx: bool, z: &mut [B], li: &[u32], lx: &[B], w: &B) {
             zi[q] -= u[q];
         }
     }
+}
+
+/// `[l0 a0 + l1 a1, l2 a0 + l3 a1]` for the block `l` and the pair `a` (in both halves of
+/// `a4`): the forward solve's and the D solve's block product, summed as `solve_body` sums it.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline]
+unsafe fn block_times(l: &B, a4: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m128d {
+    use std::arch::x86_64::*;
+    // SAFETY: l is 4 readable values
+    let p = _mm256_mul_pd(unsafe { _mm256_loadu_pd(l.as_ptr()) }, a4);
+    _mm_hadd_pd(_mm256_castpd256_pd128(p), _mm256_extractf128_pd::<1>(p))
 }
 
 #[cfg(target_arch = "x86_64")]
