@@ -16,9 +16,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 /// [`write_atomic`] for several files at once: every temporary file is written first, then all
 /// are flushed to the disk together (one thread each: the file system commits them in one
 /// journal transaction, where one after the other each fsync waited for its own; a solve's three
-/// outputs 1.4 -> 0.6 ms), then each is renamed into place in the given order. On a failure the
-/// path it concerns comes back with the error; files not yet renamed keep their earlier
-/// contents and no temporary file is left.
+/// outputs 1.4 -> 0.6 ms), then, once all are on the disk, all are renamed into place (also
+/// in parallel). A failure before the renames changes nothing; a failed rename comes back with
+/// its path, the other files then hold either their earlier or their new contents, each whole.
+/// No temporary file is left.
 pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::io::Error)> {
     if files.is_empty() {
         return Ok(());
@@ -77,11 +78,31 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::i
         clean(0);
         return Err((files[k].0.to_path_buf(), e));
     }
-    for (k, ((path, _), tmp)) in files.iter().zip(&tmps).enumerate() {
-        if let Err(e) = std::fs::rename(tmp, path) {
-            clean(k);
-            return Err((path.to_path_buf(), e));
-        }
+    // the renames in parallel too: renaming over an earlier result frees that file's blocks
+    // inside the call (0.2-0.4 ms for a CSV), and the frees overlap
+    let renamed: Vec<std::io::Result<()>> = std::thread::scope(|s| {
+        let threads: Vec<_> = files
+            .iter()
+            .zip(&tmps)
+            .skip(1)
+            .map(|((path, _), tmp)| s.spawn(move || std::fs::rename(tmp, path)))
+            .collect();
+        let first = std::fs::rename(&tmps[0], files[0].0);
+        std::iter::once(first)
+            .chain(threads.into_iter().map(|t| {
+                t.join()
+                    .unwrap_or_else(|_| Err(std::io::Error::other("rename thread panicked")))
+            }))
+            .collect()
+    });
+    if let Some((k, e)) = renamed
+        .into_iter()
+        .enumerate()
+        .find_map(|(k, r)| r.err().map(|e| (k, e)))
+    {
+        // the temporary files of the renames that failed (the others are gone already)
+        clean(0);
+        return Err((files[k].0.to_path_buf(), e));
     }
     Ok(())
 }
@@ -119,7 +140,7 @@ mod tests {
     }
 
     #[test]
-    fn a_failed_rename_keeps_the_files_not_yet_replaced_and_leaves_no_temporary_file() {
+    fn a_failed_rename_leaves_every_file_whole_and_no_temporary_file() {
         let d = dir("fail");
         let (a, b, c) = (d.join("a.csv"), d.join("b"), d.join("c.json"));
         std::fs::write(&a, "old a").unwrap();
@@ -128,15 +149,17 @@ mod tests {
         std::fs::create_dir_all(b.join("inside")).unwrap();
         let (p, _) = write_atomic_all(&[(&a, b"new a"), (&b, b"new b"), (&c, b"new c")]).unwrap_err();
         assert_eq!(p, b);
-        // a was renamed before the failure, c was not
-        assert_eq!(std::fs::read_to_string(&a).unwrap(), "new a");
-        assert_eq!(std::fs::read_to_string(&c).unwrap(), "old c");
+        // the others were renamed or not, each whole
+        let a_now = std::fs::read_to_string(&a).unwrap();
+        assert!(a_now == "new a" || a_now == "old a", "{a_now}");
+        let c_now = std::fs::read_to_string(&c).unwrap();
+        assert!(c_now == "new c" || c_now == "old c", "{c_now}");
         assert!(b.join("inside").is_dir());
         assert_eq!(temps_left(&d), 0);
         // a folder that does not exist: nothing is written
         let (p, _) = write_atomic_all(&[(&a, b"x"), (&d.join("no/such.csv"), b"y")]).unwrap_err();
         assert_eq!(p, d.join("no/such.csv"));
-        assert_eq!(std::fs::read_to_string(&a).unwrap(), "new a");
+        assert_eq!(std::fs::read_to_string(&a).unwrap(), a_now);
         assert_eq!(temps_left(&d), 0);
         std::fs::remove_dir_all(&d).unwrap();
     }
