@@ -209,23 +209,34 @@ impl Nlp for Floor {
     }
 }
 
-/// The BLAS library the binary loads (`ldd`, symbolic links resolved): the speed of MUMPS'
-/// large frontal matrices depends on it.
+/// The BLAS library MUMPS runs on: the one `ldd` shows the binary linking, or, where build.rs
+/// left MUMPS, LAPACK and BLAS to be opened at their first use (src/ipopt/lazy.rs), the
+/// `libblas.so.3` the dynamic linker would open (`ldconfig -p`); symbolic links resolved (the
+/// speed of MUMPS' dense kernels depends on it).
 fn blas_in_use(bin: &Path) -> String {
-    let out = std::process::Command::new("ldd").arg(bin).output();
-    let text = out
-        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
-        .unwrap_or_default();
-    text.lines()
-        .find(|l| l.trim_start().starts_with("libblas.so"))
-        .and_then(|l| l.split("=>").nth(1))
-        .and_then(|r| r.split_whitespace().next())
-        .map(|p| {
-            std::fs::canonicalize(p)
-                .map(|c| c.display().to_string())
-                .unwrap_or_else(|_| p.to_string())
-        })
-        .unwrap_or_else(|| "unknown (ldd found no libblas)".into())
+    let lines = |cmd: &str, args: &[&str]| {
+        std::process::Command::new(cmd)
+            .args(args)
+            .output()
+            .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+            .unwrap_or_default()
+    };
+    let resolve = |p: &str| {
+        std::fs::canonicalize(p)
+            .map(|c| c.display().to_string())
+            .unwrap_or_else(|_| p.to_string())
+    };
+    let path_of = |text: &str| -> Option<String> {
+        text.lines()
+            .find(|l| l.trim_start().starts_with("libblas.so.3"))
+            .and_then(|l| l.split("=>").nth(1))
+            .and_then(|r| r.split_whitespace().next())
+            .map(resolve)
+    };
+    let linked = lines("ldd", &[&bin.display().to_string()]);
+    path_of(&linked)
+        .or_else(|| path_of(&lines("/sbin/ldconfig", &["-p"])).map(|p| format!("{p} (opened at first use)")))
+        .unwrap_or_else(|| "unknown (neither ldd nor ldconfig shows libblas.so.3)".into())
 }
 
 /// The relaxation Hessian, exact against auto, on the templates whose weights are degenerate
