@@ -14,6 +14,7 @@
 #![allow(clippy::needless_range_loop, clippy::type_complexity)]
 
 pub mod cli;
+pub mod cpu;
 pub mod ipopt;
 pub mod ldl;
 pub mod lie;

@@ -24,19 +24,8 @@
 //! every routine with the system's `libblas.so.3`: bit for bit, `dnrm2`'s 16-lane sums to
 //! 4 ulp.
 
+use crate::cpu::has_avx;
 use std::os::raw::c_int;
-
-/// Whether the CPU has AVX (checked once, then a cached load).
-fn has_avx() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
 
 /// Offset of element `i` of an `n`-vector with increment `inc` (Fortran's rule: a negative
 /// increment walks the array from its end).

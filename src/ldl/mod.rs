@@ -23,6 +23,8 @@
 
 /// Blocks are at most 2x2 and stored row-major with stride 2; unused entries stay zero, so every
 /// product below runs on full 2x2 arrays without looking at block sizes.
+use crate::cpu::has_avx;
+
 type B = [f64; 4];
 const NONE: u32 = u32::MAX;
 
@@ -542,12 +544,7 @@ impl Kkt {
         let Some(s) = self.sym.as_ref() else { return };
         let nb = s.nb;
         let x = &mut self.work.x;
-        x.clear();
-        x.extend(
-            s.scal
-                .iter()
-                .map(|sc| [b[sc[0] as usize], if sc[1] == NONE { 0.0 } else { b[sc[1] as usize] }]),
-        );
+        gather(&s.scal, b, x);
         // the analysis made every row index of L a block index below nb
         debug_assert!(s.li.iter().all(|&i| (i as usize) < nb));
         let xp = x.as_mut_ptr() as *mut f64;
@@ -588,12 +585,7 @@ impl Kkt {
                 _mm_storeu_pd(xp.add(2 * j), xj);
             }
         }
-        for (sc, xv) in s.scal.iter().zip(x.iter()) {
-            b[sc[0] as usize] = xv[0];
-            if sc[1] != NONE {
-                b[sc[1] as usize] = xv[1];
-            }
-        }
+        scatter(&s.scal, x, b);
     }
 
     #[inline(always)]
@@ -601,12 +593,7 @@ impl Kkt {
         let Some(s) = self.sym.as_ref() else { return };
         let nb = s.nb;
         let x = &mut self.work.x;
-        x.clear();
-        x.extend(
-            s.scal
-                .iter()
-                .map(|sc| [b[sc[0] as usize], if sc[1] == NONE { 0.0 } else { b[sc[1] as usize] }]),
-        );
+        gather(&s.scal, b, x);
         let col = |j: usize| s.li[s.lp[j]..s.lp[j + 1]].iter().zip(&self.lx[s.lp[j]..s.lp[j + 1]]);
         for j in 0..nb {
             let xj = x[j];
@@ -629,24 +616,28 @@ impl Kkt {
             }
             x[j] = xj;
         }
-        for (sc, xv) in s.scal.iter().zip(x.iter()) {
-            b[sc[0] as usize] = xv[0];
-            if sc[1] != NONE {
-                b[sc[1] as usize] = xv[1];
-            }
-        }
+        scatter(&s.scal, x, b);
     }
 }
 
-/// Whether the CPU runs the AVX form of [`column_update`] (checked once, then a cached load).
-fn has_avx() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+/// The right-hand side in block order: `x[j]` = the entries of `b` at block j's one or two rows.
+#[inline(always)]
+fn gather(scal: &[[u32; 2]], b: &[f64], x: &mut Vec<[f64; 2]>) {
+    x.clear();
+    x.extend(
+        scal.iter()
+            .map(|sc| [b[sc[0] as usize], if sc[1] == NONE { 0.0 } else { b[sc[1] as usize] }]),
+    );
+}
+
+/// The solution back in the original order (the inverse of [`gather`]).
+#[inline(always)]
+fn scatter(scal: &[[u32; 2]], x: &[[f64; 2]], b: &mut [f64]) {
+    for (sc, xv) in scal.iter().zip(x) {
+        b[sc[0] as usize] = xv[0];
+        if sc[1] != NONE {
+            b[sc[1] as usize] = xv[1];
+        }
     }
 }
 

@@ -54,57 +54,48 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::i
             }
         }
     }
-    let synced: Vec<std::io::Result<()>> = std::thread::scope(|s| {
-        let Some((last, rest)) = handles.split_last() else {
-            return vec![];
-        };
-        let threads: Vec<_> = rest.iter().map(|f| s.spawn(move || f.sync_all())).collect();
-        let mine = last.sync_all();
-        threads
-            .into_iter()
-            .map(|t| {
-                t.join()
-                    .unwrap_or_else(|_| Err(std::io::Error::other("fsync thread panicked")))
-            })
-            .chain(std::iter::once(mine))
-            .collect()
-    });
+    let synced = in_parallel(&handles, |f| f.sync_all());
     drop(handles);
-    if let Some((k, e)) = synced
-        .into_iter()
-        .enumerate()
-        .find_map(|(k, r)| r.err().map(|e| (k, e)))
-    {
-        clean(0);
-        return Err((files[k].0.to_path_buf(), e));
-    }
     // the renames in parallel too: renaming over an earlier result frees that file's blocks
     // inside the call (0.2-0.4 ms for a CSV), and the frees overlap
-    let renamed: Vec<std::io::Result<()>> = std::thread::scope(|s| {
-        let threads: Vec<_> = files
-            .iter()
-            .zip(&tmps)
-            .skip(1)
-            .map(|((path, _), tmp)| s.spawn(move || std::fs::rename(tmp, path)))
-            .collect();
-        let first = std::fs::rename(&tmps[0], files[0].0);
-        std::iter::once(first)
+    let pairs: Vec<(&Path, &PathBuf)> = files.iter().map(|(p, _)| *p).zip(&tmps).collect();
+    synced
+        .and_then(|_| in_parallel(&pairs, |(path, tmp)| std::fs::rename(tmp, path)))
+        .map_err(|(k, e)| {
+            // every temporary file left (after a failed rename the others are gone already)
+            clean(0);
+            (files[k].0.to_path_buf(), e)
+        })
+}
+
+/// `step` on every item, the first on this thread and each other one on a thread of its own;
+/// every step runs, and the first failure (by item index; a panicking step is one) comes back
+/// with its index.
+fn in_parallel<T: Sync>(
+    items: &[T],
+    step: impl Fn(&T) -> std::io::Result<()> + Sync,
+) -> Result<(), (usize, std::io::Error)> {
+    let Some((first, rest)) = items.split_first() else {
+        return Ok(());
+    };
+    let results: Vec<std::io::Result<()>> = std::thread::scope(|s| {
+        let threads: Vec<_> = rest.iter().map(|it| s.spawn(|| step(it))).collect();
+        let mine = step(first);
+        std::iter::once(mine)
             .chain(threads.into_iter().map(|t| {
                 t.join()
-                    .unwrap_or_else(|_| Err(std::io::Error::other("rename thread panicked")))
+                    .unwrap_or_else(|_| Err(std::io::Error::other("output thread panicked")))
             }))
             .collect()
     });
-    if let Some((k, e)) = renamed
+    match results
         .into_iter()
         .enumerate()
         .find_map(|(k, r)| r.err().map(|e| (k, e)))
     {
-        // the temporary files of the renames that failed (the others are gone already)
-        clean(0);
-        return Err((files[k].0.to_path_buf(), e));
+        Some(f) => Err(f),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 #[cfg(test)]
