@@ -38,8 +38,8 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::i
             dir.join(format!(".{name}.tmp-{}", std::process::id()))
         })
         .collect();
-    let clean = |from: usize| {
-        for t in &tmps[from..] {
+    let clean = || {
+        for t in &tmps {
             let _ = std::fs::remove_file(t);
         }
     };
@@ -49,7 +49,7 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::i
         match res {
             Ok(f) => handles.push(f),
             Err(e) => {
-                clean(0);
+                clean();
                 return Err((path.to_path_buf(), e));
             }
         }
@@ -63,7 +63,7 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::i
         .and_then(|_| in_parallel(&pairs, |(path, tmp)| std::fs::rename(tmp, path)))
         .map_err(|(k, e)| {
             // every temporary file left (after a failed rename the others are gone already)
-            clean(0);
+            clean();
             (files[k].0.to_path_buf(), e)
         })
 }
