@@ -324,7 +324,8 @@ fn ipopt_options(ens: &Ensemble, time_limit: Option<f64>) -> Result<Vec<(String,
         user.push((k.clone(), ov));
     }
     // ask Ipopt now, so that `check` gives the message and a solve never starts with a bad one
-    if let Err(r) = crate::ipopt::probe_options(&mut user) {
+    let chosen = o.iter().find(|(k, _)| k == "linear_solver").map(|(_, v)| v);
+    if let Err(r) = crate::ipopt::probe_options(&mut user, chosen) {
         let path = ens.path.display();
         return Err(input(match r.index {
             Some(i) => {

@@ -585,8 +585,13 @@ pub struct OptionRejected {
 /// option is set (a TOML integer given for a real-valued option, `mumps_pivtol = 0`, becomes
 /// that real number; an integral float for an integer option, `max_iter = 100.0`, that
 /// integer), then a solve of zero iterations starts with all of them, which is where Ipopt
-/// loads the linear solver. Ipopt's console output is captured for the explanation.
-pub fn probe_options(options: &mut [(String, OptValue)]) -> Result<(), OptionRejected> {
+/// loads the linear solver. `linear_solver` is the one the solves will use when the options
+/// do not name one (with [`LDL`] the trial never opens MUMPS). Ipopt's console output is
+/// captured for the explanation.
+pub fn probe_options(
+    options: &mut [(String, OptValue)],
+    linear_solver: Option<&OptValue>,
+) -> Result<(), OptionRejected> {
     if options.is_empty() {
         return Ok(());
     }
@@ -642,6 +647,11 @@ pub fn probe_options(options: &mut [(String, OptValue)]) -> Result<(), OptionRej
     // options that write files or only change what is printed stay out of the trial solve
     let quiet = |k: &str| k == "output_file" || k.starts_with("print_") || k.ends_with("print_level");
     let mut trial: Vec<(String, OptValue)> = options.iter().filter(|(k, _)| !quiet(k)).cloned().collect();
+    if let Some(ls) = linear_solver
+        && !trial.iter().any(|(k, _)| k == "linear_solver")
+    {
+        trial.push(("linear_solver".into(), ls.clone()));
+    }
     trial.push(("max_iter".into(), OptValue::Int(0)));
     trial.push(("print_level".into(), OptValue::Int(5)));
     let (sol, text) =
