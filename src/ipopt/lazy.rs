@@ -86,9 +86,15 @@ fn open(soname: &str) -> Result<usize, String> {
 /// Open MUMPS before a solve that may use it; the error names the library and what to do.
 pub fn ensure_mumps() -> Result<(), String> {
     MUMPS.open().map(|_| ()).map_err(|e| {
+        // Debian names the package after the library: libdmumps_seq-5.5.so in libmumps-seq-5.5
+        let pkg = MUMPS
+            .soname
+            .strip_prefix("libdmumps_seq-")
+            .and_then(|v| v.strip_suffix(".so"))
+            .map_or("libmumps-seq".to_string(), |v| format!("libmumps-seq-{v}"));
         format!(
-            "the MUMPS linear solver is not available: {e}; install it with `bash scripts/setup.sh` \
-             (Debian's libmumps-seq), or use `[solver] linear_solver = \"ldl\"`"
+            "the MUMPS linear solver is not available: {e}; install it (Debian: `apt-get install {pkg}`, \
+             which coinor-libipopt-dev depends on), or use `[solver] linear_solver = \"ldl\"`"
         )
     })
 }
