@@ -97,26 +97,35 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
     let mut ci = vec![vec![0; nn]; mm];
     let mut zi = vec![];
     let sscale: Vec<Vec<f64>> = ens.plants.iter().map(state_scale).collect();
+    // the final state's bounds: fixed Euclidean components, else the state bounds
+    let final_bounds: Vec<(Vec<f64>, Vec<f64>)> = ens
+        .plants
+        .iter()
+        .map(|p| {
+            (0..p.model.nx())
+                .map(|k| {
+                    let group = k < p.model.euclid_offset();
+                    if !group && !p.xf[k].is_nan() {
+                        (p.xf[k], p.xf[k])
+                    } else {
+                        (p.xlo[k], p.xhi[k])
+                    }
+                })
+                .unzip()
+        })
+        .collect();
+    // work buffers reused from step to step (no allocation per step)
+    let (mut lo, mut hi, mut sc, mut vars) = (vec![], vec![], vec![], vec![]);
     for t in 0..=nn {
         for (i, p) in ens.plants.iter().enumerate() {
-            let nx = p.model.nx();
-            let (lo, hi): (Vec<f64>, Vec<f64>) = if t == 0 {
-                (p.x0.clone(), p.x0.clone())
+            let (lo, hi): (&[f64], &[f64]) = if t == 0 {
+                (&p.x0, &p.x0)
             } else if t == nn {
-                (0..nx)
-                    .map(|k| {
-                        let group = k < p.model.euclid_offset();
-                        if !group && !p.xf[k].is_nan() {
-                            (p.xf[k], p.xf[k])
-                        } else {
-                            (p.xlo[k], p.xhi[k])
-                        }
-                    })
-                    .unzip()
+                (&final_bounds[i].0, &final_bounds[i].1)
             } else {
-                (p.xlo.clone(), p.xhi.clone())
+                (&p.xlo, &p.xhi)
             };
-            xi[i][t] = b.vars(&sscale[i], &lo, &hi);
+            xi[i][t] = b.vars(&sscale[i], lo, hi);
         }
         if *form == Formulation::ZState {
             let fixed = t == 0 || t == nn;
@@ -125,15 +134,18 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
         }
         if t < nn {
             for (i, p) in ens.plants.iter().enumerate() {
-                let us = p.uscale();
-                let (mut lo, mut hi) = (p.ulo.clone(), p.uhi.clone());
+                lo.clear();
+                hi.clear();
+                sc.clear();
+                lo.extend_from_slice(&p.ulo);
+                hi.extend_from_slice(&p.uhi);
+                sc.extend(p.uscale());
                 if let Formulation::Schedule(mask) = form
                     && !mask[t][i]
                 {
                     lo.iter_mut().for_each(|v| *v = 0.0);
                     hi.iter_mut().for_each(|v| *v = 0.0);
                 }
-                let mut sc = us.clone();
                 if ctrl == CtrlMap::Relaxed {
                     sc.push(1.0);
                     lo.push(0.0);
@@ -145,48 +157,52 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
     }
     // constraints, in time order
     let mut dyn_row = vec![vec![0; nn]; mm];
+    let dyn_scale: Vec<Vec<f64>> = sscale.iter().map(|ss| ss.iter().map(|s| 1.0 / s).collect()).collect();
+    let zeros = vec![0.0; ens.plants.iter().map(|p| p.model.nx()).max().unwrap_or(0)];
     for t in 0..nn {
         for (i, p) in ens.plants.iter().enumerate() {
             let nx = p.model.nx();
             let nc = p.model.nu() + (ctrl == CtrlMap::Relaxed) as usize;
-            let mut vars: Vec<usize> = (xi[i][t]..xi[i][t] + nx).collect();
+            vars.clear();
+            vars.extend(xi[i][t]..xi[i][t] + nx);
             vars.extend(ci[i][t]..ci[i][t] + nc);
             vars.extend(xi[i][t + 1]..xi[i][t + 1] + nx);
-            let rs: Vec<f64> = sscale[i].iter().map(|s| 1.0 / s).collect();
             dyn_row[i][t] = b.constraint(
                 Kind::Dynamics { plant: i, ctrl },
-                vars,
-                rs,
-                &vec![0.0; nx],
-                &vec![0.0; nx],
+                &vars,
+                &dyn_scale[i],
+                &zeros[..nx],
+                &zeros[..nx],
             );
-            let mut cv: Vec<usize> = (ci[i][t]..ci[i][t] + p.model.nu()).collect();
+            vars.clear();
+            vars.extend(ci[i][t]..ci[i][t] + p.model.nu());
             if ctrl == CtrlMap::Relaxed {
-                cv.push(ci[i][t] + p.model.nu());
+                vars.push(ci[i][t] + p.model.nu());
             }
             b.objective(
                 Kind::Cost {
                     weights: p.r.clone(),
                     ctrl,
                 },
-                cv,
+                &vars,
             );
             let eo = p.model.euclid_offset();
             if p.q.iter().any(|q| *q != 0.0) {
-                b.objective(
-                    Kind::StateCost { q: p.q.clone() },
-                    (xi[i][t] + eo..xi[i][t] + nx).collect(),
-                );
+                vars.clear();
+                vars.extend(xi[i][t] + eo..xi[i][t] + nx);
+                b.objective(Kind::StateCost { q: p.q.clone() }, &vars);
             }
             if let Some(r) = p.control_ball {
                 // |u|_2 <= r (relaxed: |v|_2 <= r, the compact set v lives in)
-                let vars: Vec<usize> = (ci[i][t]..ci[i][t] + p.model.nu()).collect();
-                b.constraint(Kind::NormBound, vars, vec![1.0 / (r * r)], &[-INF], &[1.0]);
+                vars.clear();
+                vars.extend(ci[i][t]..ci[i][t] + p.model.nu());
+                b.constraint(Kind::NormBound, &vars, &[1.0 / (r * r)], &[-INF], &[1.0]);
             }
             if t >= 1 {
                 for (idx, mx) in &p.norm_bounds {
-                    let vars: Vec<usize> = idx.iter().map(|k| xi[i][t] + eo + k).collect();
-                    b.constraint(Kind::NormBound, vars, vec![1.0 / (mx * mx)], &[-INF], &[1.0]);
+                    vars.clear();
+                    vars.extend(idx.iter().map(|k| xi[i][t] + eo + k));
+                    b.constraint(Kind::NormBound, &vars, &[1.0 / (mx * mx)], &[-INF], &[1.0]);
                 }
             }
         }
@@ -203,20 +219,16 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
                 vars.extend([zi[t + 1], zi[t + 1] + 1]);
                 b.constraint(
                     Kind::ZState { nus, umax, m: ens.m },
-                    vars,
-                    vec![1.0, 1.0],
+                    &vars,
+                    &[1.0, 1.0],
                     &[0.0, 0.0],
                     &[0.0, 0.0],
                 );
             }
             Formulation::Relax => {
-                let vars: Vec<usize> = ens
-                    .plants
-                    .iter()
-                    .enumerate()
-                    .map(|(i, p)| ci[i][t] + p.model.nu())
-                    .collect();
-                b.constraint(Kind::SumW, vars, vec![1.0], &[-INF], &[ens.m as f64]);
+                vars.clear();
+                vars.extend(ens.plants.iter().enumerate().map(|(i, p)| ci[i][t] + p.model.nu()));
+                b.constraint(Kind::SumW, &vars, &[1.0], &[-INF], &[ens.m as f64]);
             }
             Formulation::Mpcc(eps) => {
                 // every (m+1)-subset of plants: the product of their squared scaled norms
@@ -232,7 +244,7 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
                     }
                     // rows scaled by 1/eps: Ipopt's feasibility tolerance (1e-8) would
                     // otherwise accept any product below it
-                    b.constraint(Kind::Subset { sizes, umax }, vars, vec![1.0 / *eps], &[-INF], &[1.0]);
+                    b.constraint(Kind::Subset { sizes, umax }, &vars, &[1.0 / *eps], &[-INF], &[1.0]);
                 }
             }
             _ => {}
@@ -245,7 +257,7 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
                     plant: i,
                     terminal: term.clone(),
                 },
-                (xi[i][nn]..xi[i][nn] + p.model.nx()).collect(),
+                &(xi[i][nn]..xi[i][nn] + p.model.nx()).collect::<Vec<_>>(),
             );
         }
         if p.final_group_fixed() {
@@ -257,8 +269,8 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
                     plant: i,
                     target: p.xf[..ng].to_vec(),
                 },
-                vars,
-                vec![1.0; gd],
+                &vars,
+                &vec![1.0; gd],
                 &vec![0.0; gd],
                 &vec![0.0; gd],
             );

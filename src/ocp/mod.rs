@@ -532,6 +532,82 @@ pub struct ElementNlp {
     input_b: Vec<Option<Vec<f64>>>,
 }
 
+/// The local structure of an element of `kind` with `size` = (variables, rows), given the
+/// models' input matrices and closed-form derivative patterns (see [`Builder::build`]): its
+/// nonlinear variables, which Jacobian entries (row-major) are in the pattern, and its Hessian
+/// pairs (a, b, evaluated, w v pair) in pattern order. `drop` = (zero Jacobian entries, zero
+/// Hessian pairs).
+fn element_shape(
+    models: &[Model],
+    drop: (bool, bool),
+    kind: &Kind,
+    size: (usize, usize),
+    input_b: &[Option<Vec<f64>>],
+    patterns: &[Option<(Vec<bool>, Vec<bool>)>],
+) -> (Vec<usize>, Vec<bool>, Vec<(usize, usize, bool, bool)>) {
+    let (drop_zero_entries, drop_zero_pairs) = drop;
+    let (nv, nrows) = size;
+    let hvars = kind.nonlinear_vars(models, nv);
+    // every row belongs to one element, so Jacobian entries are never shared. With
+    // MUMPS each element keeps its dense block, structural zeros included: measured
+    // (callgrind, UW vehicles), dropping them shrinks MUMPS' arrowhead work but its
+    // ordering then produces larger factors, 13% more instructions over the solves.
+    // With `drop_zero_entries` (for ldl) a dynamics step leaves out what the
+    // formulation fixes at zero: the off-diagonal of I in x_{t+1}, the rows where B is
+    // zero, and the state derivatives a closed-form model never has.
+    let fixed_zero = |r: usize, k: usize| -> bool {
+        let Kind::Dynamics { plant, ctrl } = kind else {
+            return false;
+        };
+        if !drop_zero_entries {
+            return false;
+        }
+        let md = &models[*plant];
+        let (nx, nu) = (md.nx(), md.nu());
+        if k < nx {
+            return patterns[*plant].as_ref().is_some_and(|(jp, _)| !jp[r * nx + k]);
+        }
+        let Some(bm) = input_b[*plant].as_deref() else {
+            return false;
+        };
+        let next = nx + nu + usize::from(*ctrl == CtrlMap::Relaxed);
+        if k >= next {
+            r != k - next
+        } else if k >= nx + nu {
+            // the relaxed w column: -B v
+            (0..nu).all(|j| bm[r * nu + j] == 0.0)
+        } else {
+            bm[r * nu + (k - nx)] == 0.0
+        }
+    };
+    let jmask: Vec<bool> = (0..nrows)
+        .flat_map(|r| (0..nv).map(move |k| (r, k)))
+        .map(|(r, k)| !fixed_zero(r, k))
+        .collect();
+    let mut pairs = vec![];
+    for (ia, &a) in hvars.iter().enumerate() {
+        for &b in &hvars[ia..] {
+            let pk = kind.pair_kind(models, a, b);
+            if pk == PairKind::Absent || (drop_zero_pairs && pk == PairKind::Zero) {
+                continue;
+            }
+            // with drop_zero_pairs also the state pairs a closed-form step never has
+            if let Kind::Dynamics { plant, .. } = kind
+                && let Some((_, hp)) = &patterns[*plant]
+                && drop_zero_pairs
+            {
+                let nx = models[*plant].nx();
+                if a < nx && b < nx && !hp[a * nx + b] {
+                    continue;
+                }
+            }
+            let eval = pk == PairKind::Eval;
+            pairs.push((a, b, eval, eval && kind.is_wv_pair(models, a, b)));
+        }
+    }
+    (hvars, jmask, pairs)
+}
+
 /// Builder for [`ElementNlp`].
 pub struct Builder {
     models: Vec<Model>,
@@ -541,7 +617,12 @@ pub struct Builder {
     xu: Vec<f64>,
     gl: Vec<f64>,
     gu: Vec<f64>,
-    elements: Vec<(Kind, Vec<usize>, usize, usize, Vec<f64>)>,
+    /// Row scales, one per constraint row.
+    rs: Vec<f64>,
+    /// Elements: kind, first of its variables in `evars`, their number, first row, rows.
+    elements: Vec<(Kind, usize, usize, usize, usize)>,
+    /// The elements' variables, one after the other.
+    evars: Vec<usize>,
     /// Leave the Hessian pairs the formulation fixes at zero out of the pattern (see
     /// [`Builder::build`]).
     pub drop_zero_pairs: bool,
@@ -560,7 +641,9 @@ impl Builder {
             xu: vec![],
             gl: vec![],
             gu: vec![],
+            rs: vec![],
             elements: vec![],
+            evars: vec![],
             drop_zero_pairs: false,
             drop_zero_entries: false,
         }
@@ -583,17 +666,20 @@ impl Builder {
         self.xu[i] = hi;
     }
     /// Add a constraint element with rows bounded by [lo, hi] (after row scaling).
-    pub fn constraint(&mut self, kind: Kind, vars: Vec<usize>, row_scale: Vec<f64>, lo: &[f64], hi: &[f64]) -> usize {
+    pub fn constraint(&mut self, kind: Kind, vars: &[usize], row_scale: &[f64], lo: &[f64], hi: &[f64]) -> usize {
         let r0 = self.gl.len();
         let nr = row_scale.len();
         self.gl.extend_from_slice(lo);
         self.gu.extend_from_slice(hi);
-        self.elements.push((kind, vars, r0, nr, row_scale));
+        self.rs.extend_from_slice(row_scale);
+        self.elements.push((kind, self.evars.len(), vars.len(), r0, nr));
+        self.evars.extend_from_slice(vars);
         r0
     }
     /// Add an objective element.
-    pub fn objective(&mut self, kind: Kind, vars: Vec<usize>) {
-        self.elements.push((kind, vars, 0, 0, vec![]));
+    pub fn objective(&mut self, kind: Kind, vars: &[usize]) {
+        self.elements.push((kind, self.evars.len(), vars.len(), 0, 0));
+        self.evars.extend_from_slice(vars);
     }
     /// Finish: compute sparsity structures.
     pub fn build(self, obj_scale: f64) -> ElementNlp {
@@ -602,7 +688,9 @@ impl Builder {
         let mut elements = Vec::with_capacity(self.elements.len());
         let mut kinds: Vec<Kind> = vec![];
         let (mut evars, mut ejv, mut pairs, mut jslot) = (vec![], vec![], vec![], vec![]);
-        let mut row_scale = vec![1.0; self.gl.len()];
+        let row_scale = self.rs;
+        assert_eq!(row_scale.len(), self.gl.len(), "one scale per row");
+        let all_vars = self.evars;
         let input_b: Vec<Option<Vec<f64>>> = self.models.iter().map(|md| input_matrix(md, self.h)).collect();
         // which state derivatives of a step can be nonzero (closed-form models)
         let dropping = self.drop_zero_pairs || self.drop_zero_entries;
@@ -611,90 +699,20 @@ impl Builder {
             .iter()
             .map(|md| if dropping { md.state_patterns(self.h) } else { None })
             .collect();
-        for (kind, vars, row0, nrows, rs) in self.elements {
+        // The local structure of an element (which of its Jacobian entries are in the pattern,
+        // its nonlinear variables, its Hessian pairs) depends on its kind and size only: worked
+        // out once per distinct (kind, variables, rows) and reused by every step.
+        struct Shape {
+            key: (usize, usize, usize),
+            hvars: Vec<usize>,
+            jmask: Vec<bool>,
+            // (a, b, evaluated, w v pair), in pattern order
+            pairs: Vec<(usize, usize, bool, bool)>,
+        }
+        let mut shapes: Vec<Shape> = vec![];
+        for (kind, v0, nv, row0, nrows) in self.elements {
+            let vars = &all_vars[v0..v0 + nv];
             assert!(vars.len() <= MAXV && nrows <= MAXR, "element too large");
-            let hvars = kind.nonlinear_vars(&self.models, vars.len());
-            row_scale[row0..row0 + nrows].copy_from_slice(&rs);
-            // every row belongs to one element, so Jacobian entries are never shared. With
-            // MUMPS each element keeps its dense block, structural zeros included: measured
-            // (callgrind, UW vehicles), dropping them shrinks MUMPS' arrowhead work but its
-            // ordering then produces larger factors, 13% more instructions over the solves.
-            // With `drop_zero_entries` (for ldl) a dynamics step leaves out what the
-            // formulation fixes at zero: the off-diagonal of I in x_{t+1}, the rows where B is
-            // zero, and the state derivatives a closed-form model never has.
-            let fixed_zero = |r: usize, k: usize| -> bool {
-                let Kind::Dynamics { plant, ctrl } = &kind else {
-                    return false;
-                };
-                if !self.drop_zero_entries {
-                    return false;
-                }
-                let md = &self.models[*plant];
-                let (nx, nu) = (md.nx(), md.nu());
-                if k < nx {
-                    return patterns[*plant].as_ref().is_some_and(|(jp, _)| !jp[r * nx + k]);
-                }
-                let Some(bm) = input_b[*plant].as_deref() else {
-                    return false;
-                };
-                let next = nx + nu + usize::from(*ctrl == CtrlMap::Relaxed);
-                if k >= next {
-                    r != k - next
-                } else if k >= nx + nu {
-                    // the relaxed w column: -B v
-                    (0..nu).all(|j| bm[r * nu + j] == 0.0)
-                } else {
-                    bm[r * nu + (k - nx)] == 0.0
-                }
-            };
-            let js0 = jslot.len();
-            for r in 0..nrows {
-                for (k, &v) in vars.iter().enumerate() {
-                    if fixed_zero(r, k) {
-                        jslot.push(NO_SLOT);
-                    } else {
-                        jslot.push(jr.len() as u32);
-                        jr.push(row0 + r);
-                        jc.push(v);
-                    }
-                }
-            }
-            let p0 = pairs.len();
-            for (ia, &a) in hvars.iter().enumerate() {
-                for &b in &hvars[ia..] {
-                    let pk = kind.pair_kind(&self.models, a, b);
-                    if pk == PairKind::Absent || (self.drop_zero_pairs && pk == PairKind::Zero) {
-                        continue;
-                    }
-                    // with drop_zero_pairs also the state pairs a closed-form step never has
-                    if let Kind::Dynamics { plant, .. } = &kind
-                        && let Some((_, hp)) = &patterns[*plant]
-                        && self.drop_zero_pairs
-                    {
-                        let nx = self.models[*plant].nx();
-                        if a < nx && b < nx && !hp[a * nx + b] {
-                            continue;
-                        }
-                    }
-                    let (ga, gb) = (vars[a], vars[b]);
-                    let key = (ga.max(gb), ga.min(gb));
-                    let next = hr.len();
-                    let slot = *hmap.entry(key).or_insert_with(|| {
-                        hr.push(key.0);
-                        hc.push(key.1);
-                        next
-                    });
-                    if pk == PairKind::Eval {
-                        pairs.push(Pair {
-                            a: a as u8,
-                            b: b as u8,
-                            wv: kind.is_wv_pair(&self.models, a, b),
-                            slot: slot as u32,
-                        });
-                    }
-                }
-            }
-            let objective = kind.is_objective();
             // one entry per distinct kind (a few per plant): the elements of a kind share it
             let found = kinds.iter().enumerate().rev().take(64).find(|(_, k)| **k == kind);
             let ki = match found.map(|(i, _)| i) {
@@ -704,13 +722,67 @@ impl Builder {
                     kinds.len() - 1
                 }
             };
+            let kind = &kinds[ki];
+            let key = (ki, nv, nrows);
+            let si = match shapes.iter().rposition(|sh| sh.key == key) {
+                Some(si) => si,
+                None => {
+                    let (hvars, jmask, pairs) = element_shape(
+                        &self.models,
+                        (self.drop_zero_entries, self.drop_zero_pairs),
+                        kind,
+                        (nv, nrows),
+                        &input_b,
+                        &patterns,
+                    );
+                    shapes.push(Shape {
+                        key,
+                        hvars,
+                        jmask,
+                        pairs,
+                    });
+                    shapes.len() - 1
+                }
+            };
+            let sh = &shapes[si];
+            let js0 = jslot.len();
+            for r in 0..nrows {
+                for (k, &v) in vars.iter().enumerate() {
+                    if sh.jmask[r * nv + k] {
+                        jslot.push(jr.len() as u32);
+                        jr.push(row0 + r);
+                        jc.push(v);
+                    } else {
+                        jslot.push(NO_SLOT);
+                    }
+                }
+            }
+            let p0 = pairs.len();
+            for &(a, b, eval, wv) in &sh.pairs {
+                let (ga, gb) = (vars[a], vars[b]);
+                let key = (ga.max(gb), ga.min(gb));
+                let next = hr.len();
+                let slot = *hmap.entry(key).or_insert_with(|| {
+                    hr.push(key.0);
+                    hc.push(key.1);
+                    next
+                });
+                if eval {
+                    pairs.push(Pair {
+                        a: a as u8,
+                        b: b as u8,
+                        wv,
+                        slot: slot as u32,
+                    });
+                }
+            }
             elements.push(Element {
                 kind: ki as u32,
                 row0,
                 nrows: nrows as u8,
                 nv: vars.len() as u8,
-                nj: hvars.len() as u8,
-                objective,
+                nj: sh.hvars.len() as u8,
+                objective: kind.is_objective(),
                 v0: evars.len() as u32,
                 j0: ejv.len() as u32,
                 js0: js0 as u32,
@@ -718,7 +790,7 @@ impl Builder {
                 np: (pairs.len() - p0) as u32,
             });
             evars.extend(vars.iter().map(|&v| v as u32));
-            ejv.extend(hvars.iter().map(|&k| k as u8));
+            ejv.extend(sh.hvars.iter().map(|&k| k as u8));
         }
         assert!(
             jslot.len() < u32::MAX as usize && hr.len() < u32::MAX as usize,
