@@ -195,6 +195,7 @@ pub const EXIT_INPUT: u8 = 2;
 
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
+    keep_freed_memory();
     // a panic is a bug: say so in one line instead of Rust's default report
     std::panic::set_hook(Box::new(|info| {
         let msg = info
@@ -282,6 +283,22 @@ pub fn run(cli: Cli) -> Result<u8, InputError> {
 
 fn input(msg: String) -> InputError {
     InputError(msg)
+}
+
+/// glibc's allocator keeps memory a solve frees for the allocations that follow, instead of
+/// handing it back to the kernel and faulting it in again, zeroed: blocks up to 64 MiB come from
+/// the heap (not one `mmap` each) and the heap is trimmed only beyond 256 MiB free. Ipopt
+/// allocates and frees its temporary vectors at every iteration (10 MB each at N = 100,000):
+/// measured on the satellite pair's relaxation at N = 100,000 (two alternating runs of each),
+/// system time 1.52-1.81 -> 0.88-1.05 s and page faults 758,560 -> 371,917 for 40 MB more peak
+/// memory; no change on the paper scenarios.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; called before any thread starts
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 64 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+    }
 }
 
 /// Ipopt options from the scenario and the command line, after our defaults.
