@@ -11,7 +11,7 @@
 //! the compression libraries MUMPS needs) are not linked at all when pkg-config names no other
 //! dependency: Ipopt's calls into them go to the forwarders of [`src/ipopt/lazy.rs`], which open
 //! each library (by its soname, found here) at its first use. A solve with `ldl` never loads
-//! them: the process start 2.3 -> 0.9 ms.
+//! them: `mux-ocp --version` 2.3 -> 1.4 ms.
 
 use std::path::PathBuf;
 

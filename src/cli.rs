@@ -289,9 +289,9 @@ fn input(msg: String) -> InputError {
 /// handing it back to the kernel and faulting it in again, zeroed: blocks up to 64 MiB come from
 /// the heap (not one `mmap` each) and the heap is trimmed only beyond 256 MiB free. Ipopt
 /// allocates and frees its temporary vectors at every iteration (10 MB each at N = 100,000):
-/// measured on the satellite pair's relaxation at N = 100,000 (two alternating runs of each),
-/// system time 1.52-1.81 -> 0.88-1.05 s and page faults 758,560 -> 371,917 for 40 MB more peak
-/// memory; no change on the paper scenarios.
+/// measured on the satellite pair's relaxation at N = 100,000, system time 1.52-1.81 ->
+/// 0.99-1.06 s and page faults 758,560 -> 352,033 for 40 MB more peak memory; no change on the
+/// paper scenarios (README, "Speed at scale").
 fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; called before any thread starts

@@ -346,7 +346,7 @@ pub unsafe extern "C" fn dasum_(n: *const c_int, x: *const f64, incx: *const c_i
 }
 
 /// `dnrm2`: the Euclidean norm. A contiguous vector of 16 or more entries none of which needs
-/// scaling is summed in 16 lanes ([`nrm2_fast_avx`]): the result can differ from the
+/// scaling is summed in 16 lanes (`nrm2_fast_avx`): the result can differ from the
 /// reference's in the last bits. Otherwise Blue's algorithm with the reference's three
 /// accumulators (sums of squares of the small entries scaled up, of the big ones scaled down,
 /// of the rest as they are; Anderson 2017, the reference BLAS since LAPACK 3.10), in its

@@ -21,10 +21,10 @@
 //! The inertia (number of negative eigenvalues of D) is exact by Sylvester's law whenever no
 //! pivot was perturbed, which is what Ipopt's inertia correction needs.
 
-/// Blocks are at most 2x2 and stored row-major with stride 2; unused entries stay zero, so every
-/// product below runs on full 2x2 arrays without looking at block sizes.
 use crate::cpu::has_avx;
 
+/// Blocks are at most 2x2 and stored row-major with stride 2; unused entries stay zero, so every
+/// product below runs on full 2x2 arrays without looking at block sizes.
 type B = [f64; 4];
 const NONE: u32 = u32::MAX;
 
@@ -545,11 +545,11 @@ impl Kkt {
         let nb = s.nb;
         let x = &mut self.work.x;
         gather(&s.scal, b, x);
-        // the analysis made every row index of L a block index below nb
+        // every row index of L is a block index below nb: the analysis builds `li` from them
         debug_assert!(s.li.iter().all(|&i| (i as usize) < nb));
         let xp = x.as_mut_ptr() as *mut f64;
         for j in 0..nb {
-            // SAFETY: j < nb = x.len(); the entries' rows i < nb (checked above)
+            // SAFETY: j < nb = x.len(); the entries' rows i < nb (the analysis' invariant above)
             unsafe {
                 let xj = _mm256_broadcast_pd(&*(xp.add(2 * j) as *const __m128d));
                 for k in s.lp[j]..s.lp[j + 1] {
