@@ -809,6 +809,10 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
                 if a.no_verify {
                     cmd.arg("--no-verify");
                 }
+                // several solves at once already use the cores: no helper thread in each
+                if a.jobs > 1 && std::env::var_os("MUXOCP_THREADS").is_none() {
+                    cmd.env("MUXOCP_THREADS", "1");
+                }
                 if a.no_improve {
                     cmd.arg("--no-improve");
                 }

@@ -21,6 +21,7 @@ pub mod lie;
 pub mod mux;
 pub mod ocp;
 pub mod output;
+pub mod par;
 pub mod plant;
 pub mod scenario;
 pub mod traj;

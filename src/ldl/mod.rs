@@ -66,6 +66,11 @@ struct Symbolic {
     rj: Vec<u32>,
     asm_p: Vec<usize>,
     asm: Vec<Entry>,
+    /// blocks `[0, cut[0])` and `[cut[0], cut[1])` have no entry of L between them (two
+    /// threads factor their rows and solve their columns); the rest come after both
+    cut: [usize; 2],
+    /// for each column j below `cut[1]`: where its entries in rows from `cut[1]` on begin
+    lt: Vec<usize>,
 }
 
 /// Counts of one factorization.
@@ -91,6 +96,8 @@ pub struct Kkt {
     sym: Option<Symbolic>,
     lx: Vec<B>,
     dinv: Vec<B>,
+    /// whether the analysis may cut the order in two (always, except in tests that compare)
+    split: bool,
     /// workspaces kept between calls (Ipopt factors and solves the same pattern many times)
     work: Work,
 }
@@ -101,6 +108,8 @@ struct Work {
     z: Vec<B>,
     scale: Vec<f64>,
     x: Vec<[f64; 2]>,
+    /// the split groups' forward products with the later rows
+    acc: [Vec<[f64; 2]>; 2],
 }
 
 /// Why a factorization failed.
@@ -127,6 +136,7 @@ impl Kkt {
             rows,
             cols,
             sym: None,
+            split: true,
             lx: Vec::new(),
             dinv: Vec::new(),
             work: Work::default(),
@@ -153,7 +163,7 @@ impl Kkt {
             self.rows = Vec::new();
             self.cols = Vec::new();
         }
-        self.numeric(vals)
+        self.numeric(vals, has_avx())
     }
 
     /// Pair multiplier rows with primal columns (maximum matching, largest |value| first).
@@ -298,32 +308,19 @@ impl Kkt {
             }
             ap[b + 1] = ai.len();
         }
-        let (perm, pinv) = match amd::order(nb, &ap, &ai, &amd::Control::default()) {
+        let (mut perm, mut pinv) = match amd::order(nb, &ap, &ai, &amd::Control::default()) {
             Ok((p, pi, _)) => (p, pi),
             Err(_) => ((0..nb).collect(), (0..nb).collect()),
         };
-        // elimination tree and column counts (Liu's algorithm over the block pattern)
-        let mut parent = vec![NONE; nb];
-        let mut flag = vec![NONE; nb];
-        let mut lnz = vec![0usize; nb];
-        for k in 0..nb {
-            flag[k] = k as u32;
-            let old = perm[k];
-            for &nbr in &ai[ap[old]..ap[old + 1]] {
-                let mut i = pinv[nbr];
-                if i >= k {
-                    continue;
-                }
-                while flag[i] != k as u32 {
-                    if parent[i] == NONE {
-                        parent[i] = k as u32;
-                    }
-                    lnz[i] += 1;
-                    flag[i] = k as u32;
-                    i = parent[i] as usize;
-                }
-            }
+        let (mut parent, mut lnz) = etree(&ap, &ai, &perm, &pinv);
+        let mut cut = [0, 0];
+        if self.split
+            && nb >= SPLIT_MIN_BLOCKS
+            && let Some(sp) = order_for_two(&ap, &ai, &perm, &parent, &lnz)
+        {
+            (perm, pinv, parent, lnz, cut) = sp;
         }
+        let mut flag = vec![NONE; nb];
         let mut lp = vec![0usize; nb + 1];
         for k in 0..nb {
             lp[k + 1] = lp[k] + lnz[k];
@@ -400,6 +397,29 @@ impl Kkt {
         }
         debug_assert!(rj.len() == nl && (0..nb).all(|j| cnt[j] == lp[j + 1] - lp[j]));
         let scal: Vec<[u32; 2]> = perm.iter().map(|&b| scal0[b]).collect();
+        let lt: Vec<usize> = (0..cut[1])
+            .map(|j| {
+                lp[j]
+                    + li[lp[j]..lp[j + 1]]
+                        .iter()
+                        .take_while(|&&i| (i as usize) < cut[1])
+                        .count()
+            })
+            .collect();
+        // what the solves' unchecked indexing stands on: every row of L is a block, and a
+        // split column's rows before lt[j] lie in its own part, those after in the later rows
+        // (no entry links the two parts)
+        assert!(
+            li.iter().all(|&i| (i as usize) < nb),
+            "ldl: a row of L outside the matrix"
+        );
+        for j in 0..cut[1] {
+            let own = if j < cut[0] { 0..cut[0] } else { cut[0]..cut[1] };
+            assert!(
+                li[lp[j]..lt[j]].iter().all(|&i| own.contains(&(i as usize))),
+                "ldl: the two parts of the order are linked"
+            );
+        }
         Symbolic {
             nb,
             scal,
@@ -409,214 +429,752 @@ impl Kkt {
             rj,
             asm_p,
             asm,
+            cut,
+            lt,
         }
     }
 
-    #[inline(never)]
-    fn numeric(&mut self, vals: &[f64]) -> Result<Stats, Failure> {
-        #[cfg(target_arch = "x86_64")]
-        if has_avx() {
-            // SAFETY: the CPU has AVX
-            return unsafe { self.numeric_avx(vals) };
-        }
-        self.numeric_body(vals, false)
-    }
-
-    /// [`Kkt::numeric`] compiled for AVX (the block products of `column_update` in 256-bit
-    /// registers).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx")]
-    unsafe fn numeric_avx(&mut self, vals: &[f64]) -> Result<Stats, Failure> {
-        self.numeric_body(vals, true)
-    }
-
-    #[inline(always)]
-    fn numeric_body(&mut self, vals: &[f64], avx: bool) -> Result<Stats, Failure> {
+    /// The numeric factorization, with the AVX forms of the inner loops when `avx` (the CPU
+    /// has it) and the portable ones otherwise: both give the same bits.
+    fn numeric(&mut self, vals: &[f64], avx: bool) -> Result<Stats, Failure> {
         let s = self.sym.as_ref().expect("analysed");
         let nb = s.nb;
         let w = &mut self.work;
-        // scale of each block row: largest |value| among its entries
         w.scale.clear();
         w.scale.resize(nb, 0.0);
-        let scale = &mut w.scale;
-        // (values are finite here: plain comparisons, not f64::max and its NaN rules)
-        for e in 0..nb {
-            let mut se = scale[e];
-            for a in &s.asm[s.asm_p[e]..s.asm_p[e + 1]] {
-                let v = vals[a.t as usize].abs();
-                if v > se {
-                    se = v;
-                }
-                let sj = &mut scale[a.j as usize];
-                if v > *sj {
-                    *sj = v;
-                }
-            }
-            scale[e] = scale[e].max(se);
-        }
+        // the later rows' entries may lie in any column: their scales first
+        row_scales(s, vals, s.cut[1]..nb, &mut w.scale, 0);
         let nl = s.lp[nb];
         self.lx.resize(nl, [0.0; 4]);
         self.dinv.resize(nb, [0.0; 4]);
-        w.lnz.clear();
         w.lnz.resize(nb, 0);
         w.z.resize(nb, [0.0; 4]);
-        let (lnz, z) = (&mut w.lnz, &mut w.z);
+        let np = self.n_primal;
         let mut stats = Stats {
             l_blocks: nl,
             ..Stats::default()
         };
-        for k in 0..nb {
-            let row = &s.rj[s.rp[k]..s.rp[k + 1]];
-            for &j in row {
-                z[j as usize] = [0.0; 4];
-            }
-            let mut dk: B = [0.0; 4];
-            for a in &s.asm[s.asm_p[k]..s.asm_p[k + 1]] {
-                let v = vals[a.t as usize];
-                let j = a.j as usize;
-                if j == k {
-                    dk[a.pos as usize] += v;
-                    if a.sym {
-                        let p = a.pos as usize;
-                        dk[(p % 2) * 2 + p / 2] += v;
-                    }
-                } else {
-                    z[j][a.pos as usize] += v;
-                }
-            }
-            for &j in row {
-                let j = j as usize;
-                let w = z[j];
-                let (p0, p1) = (s.lp[j], s.lp[j] + lnz[j]);
-                column_update(avx, z, &s.li[p0..p1], &self.lx[p0..p1], &w);
-                let lkj = transpose(&mul(&self.dinv[j], &w));
-                let u = mul(&lkj, &w);
-                for q in 0..4 {
-                    dk[q] -= u[q];
-                }
-                self.lx[p1] = lkj;
-                lnz[j] += 1;
-            }
-            let tol = 1e-12 * if scale[k] > 0.0 { scale[k] } else { 1.0 };
-            let (dinv, neg, pert) = if s.scal[k][1] == NONE {
-                let mut d = dk[0];
-                let pert = d.abs() < tol;
-                if pert {
-                    // the sign its row calls for: + for a primal row, - for a multiplier row
-                    d = if (s.scal[k][0] as usize) < self.n_primal {
-                        tol
-                    } else {
-                        -tol
-                    };
-                }
-                ([1.0 / d, 0.0, 0.0, 0.0], usize::from(d < 0.0), pert)
-            } else {
-                invert2(&dk, tol)
+        let [c0, c1] = s.cut;
+        if c1 > 0 {
+            // the two independent groups of rows, each in its own slices of the arrays
+            let (lx0, lxr) = self.lx.split_at_mut(s.lp[c0]);
+            let (lx1, _) = lxr.split_at_mut(s.lp[c1] - s.lp[c0]);
+            let (d0, dr) = self.dinv.split_at_mut(c0);
+            let (n0, nr) = w.lnz.split_at_mut(c0);
+            let (z0, zr) = w.z.split_at_mut(c0);
+            let (s0, sr) = w.scale.split_at_mut(c0);
+            let part = |lx, dinv, lnz, z, scale, off, lx_off| Part {
+                lx,
+                lx_off,
+                dinv,
+                lnz,
+                z,
+                scale,
+                off,
             };
-            if !dinv.iter().all(|x| x.is_finite()) {
-                return Err(Failure::NotFinite);
+            let p0 = part(lx0, d0, n0, z0, s0, 0, 0);
+            let p1 = part(
+                lx1,
+                &mut dr[..c1 - c0],
+                &mut nr[..c1 - c0],
+                &mut zr[..c1 - c0],
+                &mut sr[..c1 - c0],
+                c0,
+                s.lp[c0],
+            );
+            let (a, b) = crate::par::join(
+                || rows(s, vals, np, 0..c0, p0, avx),
+                || rows(s, vals, np, c0..c1, p1, avx),
+            );
+            for st in [a?, b?] {
+                stats.negative += st.negative;
+                stats.perturbed += st.perturbed;
             }
-            self.dinv[k] = dinv;
-            stats.negative += neg;
-            stats.perturbed += usize::from(pert);
         }
+        let all = Part {
+            lx: &mut self.lx,
+            lx_off: 0,
+            dinv: &mut self.dinv,
+            lnz: &mut w.lnz,
+            z: &mut w.z,
+            scale: &mut w.scale,
+            off: 0,
+        };
+        let st = rows(s, vals, np, c1..nb, all, avx)?;
+        stats.negative += st.negative;
+        stats.perturbed += st.perturbed;
         Ok(stats)
     }
 
     /// Solve `A x = b` in place with the last factorization.
     pub fn solve(&mut self, b: &mut [f64]) {
-        #[cfg(target_arch = "x86_64")]
-        if has_avx() {
-            // SAFETY: the CPU has AVX
-            return unsafe { self.solve_avx(b) };
-        }
-        self.solve_body(b)
+        self.solve_with(b, has_avx())
     }
 
-    /// [`Kkt::solve`] in 256-bit registers: each 2x2 block times a 2-vector is one product of
-    /// four lanes and one horizontal (forward, D) or vertical (backward) sum of two, the same
-    /// products summed in the same order as [`Kkt::solve_body`] (no fused multiply-add), so
-    /// both give the same bits.
+    /// [`Kkt::solve`] with the AVX forms of the inner loops (`avx`, when the CPU has it) or
+    /// the portable ones: both give the same bits.
+    fn solve_with(&mut self, b: &mut [f64], avx: bool) {
+        let Some(s) = self.sym.as_ref() else { return };
+        let (nb, [c0, c1]) = (s.nb, s.cut);
+        let w = &mut self.work;
+        gather(&s.scal, b, &mut w.x);
+        let lx = &self.lx[..];
+        let x = &mut w.x[..];
+        if c1 > 0 {
+            // forward: each group's columns update its own rows and add their products with
+            // the later rows into an accumulator of its own; the later rows subtract both
+            let (x0, xr) = x.split_at_mut(c0);
+            let (x1, xt) = xr.split_at_mut(c1 - c0);
+            let nt = nb - c1;
+            for a in &mut w.acc {
+                a.clear();
+                a.resize(nt, [0.0; 2]);
+            }
+            let [a0, a1] = &mut w.acc;
+            crate::par::join(
+                || forward(avx, s, lx, 0..c0, x0, 0, a0),
+                || forward(avx, s, lx, c0..c1, x1, c0, a1),
+            );
+            for ((xi, p), q) in xt.iter_mut().zip(a0.iter()).zip(a1.iter()) {
+                *xi = [(xi[0] - p[0]) - q[0], (xi[1] - p[1]) - q[1]];
+            }
+        }
+        {
+            let xt = &mut x[c1..];
+            forward(avx, s, lx, c1..nb, xt, c1, &mut []);
+            for (j, xj) in (c1..nb).zip(xt.iter_mut()) {
+                *xj = times(avx, &self.dinv[j], *xj);
+            }
+            for (j, xj) in (0..c1).zip(x[..c1].iter_mut()) {
+                *xj = times(avx, &self.dinv[j], *xj);
+            }
+        }
+        let (xg, xt) = x.split_at_mut(c1);
+        backward(avx, s, lx, c1..nb, xt, c1, &[]);
+        if c1 > 0 {
+            let (x0, x1) = xg.split_at_mut(c0);
+            let xt = &*xt;
+            crate::par::join(
+                || backward(avx, s, lx, 0..c0, x0, 0, xt),
+                || backward(avx, s, lx, c0..c1, x1, c0, xt),
+            );
+        }
+        scatter(&s.scal, x, b);
+    }
+}
+
+/// One thread's share of a factorization: the rows it factors write only these slices (column
+/// j's entries of L at `lx[p - lx_off]`, its pivot and count at `[j - off]`).
+struct Part<'a> {
+    lx: &'a mut [B],
+    lx_off: usize,
+    dinv: &'a mut [B],
+    lnz: &'a mut [usize],
+    z: &'a mut [B],
+    scale: &'a mut [f64],
+    off: usize,
+}
+
+/// Scale of each block row: the largest |value| among its entries (row e's entries in rows
+/// `r`; `scale` holds the rows from `off` on, the columns these entries reach).
+fn row_scales(s: &Symbolic, vals: &[f64], r: std::ops::Range<usize>, scale: &mut [f64], off: usize) {
+    // (values are finite here: plain comparisons, not f64::max and its NaN rules)
+    for e in r {
+        let mut se = scale[e - off];
+        for a in &s.asm[s.asm_p[e]..s.asm_p[e + 1]] {
+            let v = vals[a.t as usize].abs();
+            if v > se {
+                se = v;
+            }
+            let sj = &mut scale[a.j as usize - off];
+            if v > *sj {
+                *sj = v;
+            }
+        }
+        let sc = &mut scale[e - off];
+        *sc = sc.max(se);
+    }
+}
+
+/// Factor the rows `r` of L and D (up-looking: row k from the rows of its pattern, which
+/// come before it and, for a split group, lie in the same group).
+#[inline(never)]
+fn rows(
+    s: &Symbolic,
+    vals: &[f64],
+    n_primal: usize,
+    r: std::ops::Range<usize>,
+    p: Part,
+    avx: bool,
+) -> Result<Stats, Failure> {
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx")]
-    unsafe fn solve_avx(&mut self, b: &mut [f64]) {
-        use std::arch::x86_64::*;
-        let Some(s) = self.sym.as_ref() else { return };
-        let nb = s.nb;
-        let x = &mut self.work.x;
-        gather(&s.scal, b, x);
-        // every row index of L is a block index below nb: the analysis builds `li` from them
-        debug_assert!(s.li.iter().all(|&i| (i as usize) < nb));
-        let xp = x.as_mut_ptr() as *mut f64;
-        for j in 0..nb {
-            // SAFETY: j < nb = x.len(); the entries' rows i < nb (the analysis' invariant above)
-            unsafe {
-                let xj = _mm256_broadcast_pd(&*(xp.add(2 * j) as *const __m128d));
-                for k in s.lp[j]..s.lp[j + 1] {
-                    let i = *s.li.get_unchecked(k) as usize;
-                    let xi = xp.add(2 * i);
-                    _mm_storeu_pd(
-                        xi,
-                        _mm_sub_pd(_mm_loadu_pd(xi), block_times(self.lx.get_unchecked(k), xj)),
-                    );
-                }
-            }
-        }
-        for j in 0..nb {
-            // SAFETY: j < nb
-            unsafe {
-                let xj = _mm256_broadcast_pd(&*(xp.add(2 * j) as *const __m128d));
-                _mm_storeu_pd(xp.add(2 * j), block_times(&self.dinv[j], xj));
-            }
-        }
-        for j in (0..nb).rev() {
-            // SAFETY: as in the forward pass
-            unsafe {
-                let mut xj = _mm_loadu_pd(xp.add(2 * j));
-                for k in s.lp[j]..s.lp[j + 1] {
-                    let i = *s.li.get_unchecked(k) as usize;
-                    let xi = xp.add(2 * i);
-                    // [l0 xi0 + l2 xi1, l1 xi0 + l3 xi1]: lanes [xi0 xi0 | xi1 xi1], halves added
-                    let a =
-                        _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(_mm_set1_pd(*xi)), _mm_set1_pd(*xi.add(1)));
-                    let p = _mm256_mul_pd(_mm256_loadu_pd(self.lx.get_unchecked(k).as_ptr()), a);
-                    xj = _mm_sub_pd(xj, _mm_add_pd(_mm256_castpd256_pd128(p), _mm256_extractf128_pd::<1>(p)));
-                }
-                _mm_storeu_pd(xp.add(2 * j), xj);
-            }
-        }
-        scatter(&s.scal, x, b);
+    if avx {
+        // SAFETY: the caller checked that the CPU has AVX
+        return unsafe { rows_avx(s, vals, n_primal, r, p) };
     }
+    rows_body(s, vals, n_primal, r, p, false)
+}
 
-    #[inline(always)]
-    fn solve_body(&mut self, b: &mut [f64]) {
-        let Some(s) = self.sym.as_ref() else { return };
-        let nb = s.nb;
-        let x = &mut self.work.x;
-        gather(&s.scal, b, x);
-        let col = |j: usize| s.li[s.lp[j]..s.lp[j + 1]].iter().zip(&self.lx[s.lp[j]..s.lp[j + 1]]);
-        for j in 0..nb {
-            let xj = x[j];
-            for (&i, l) in col(j) {
-                let xi = &mut x[i as usize];
-                xi[0] -= l[0] * xj[0] + l[1] * xj[1];
-                xi[1] -= l[2] * xj[0] + l[3] * xj[1];
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn rows_avx(
+    s: &Symbolic,
+    vals: &[f64],
+    n_primal: usize,
+    r: std::ops::Range<usize>,
+    p: Part,
+) -> Result<Stats, Failure> {
+    rows_body(s, vals, n_primal, r, p, true)
+}
+
+#[inline(always)]
+fn rows_body(
+    s: &Symbolic,
+    vals: &[f64],
+    n_primal: usize,
+    r: std::ops::Range<usize>,
+    p: Part,
+    avx: bool,
+) -> Result<Stats, Failure> {
+    let Part {
+        lx,
+        lx_off,
+        dinv,
+        lnz,
+        z,
+        scale,
+        off,
+    } = p;
+    // a split group's rows' scales (the later rows' entries are in already: `numeric` did
+    // them first); the counts of these columns start here
+    if r.end <= s.cut[1] {
+        row_scales(s, vals, r.clone(), scale, off);
+    }
+    lnz[r.start - off..r.end - off].fill(0);
+    let mut stats = Stats::default();
+    for k in r {
+        let row = &s.rj[s.rp[k]..s.rp[k + 1]];
+        for &j in row {
+            z[j as usize - off] = [0.0; 4];
+        }
+        let mut dk: B = [0.0; 4];
+        for a in &s.asm[s.asm_p[k]..s.asm_p[k + 1]] {
+            let v = vals[a.t as usize];
+            let j = a.j as usize;
+            if j == k {
+                dk[a.pos as usize] += v;
+                if a.sym {
+                    let p = a.pos as usize;
+                    dk[(p % 2) * 2 + p / 2] += v;
+                }
+            } else {
+                z[j - off][a.pos as usize] += v;
             }
         }
-        for j in 0..nb {
-            let (di, xj) = (&self.dinv[j], x[j]);
-            x[j] = [di[0] * xj[0] + di[1] * xj[1], di[2] * xj[0] + di[3] * xj[1]];
-        }
-        for j in (0..nb).rev() {
-            let mut xj = x[j];
-            for (&i, l) in col(j) {
-                let xi = x[i as usize];
-                xj[0] -= l[0] * xi[0] + l[2] * xi[1];
-                xj[1] -= l[1] * xi[0] + l[3] * xi[1];
+        for &j in row {
+            let j = j as usize;
+            let w = z[j - off];
+            let (p0, p1) = (s.lp[j], s.lp[j] + lnz[j - off]);
+            column_update(avx, z, off, &s.li[p0..p1], &lx[p0 - lx_off..p1 - lx_off], &w);
+            let lkj = transpose(&mul(&dinv[j - off], &w));
+            let u = mul(&lkj, &w);
+            for q in 0..4 {
+                dk[q] -= u[q];
             }
-            x[j] = xj;
+            lx[p1 - lx_off] = lkj;
+            lnz[j - off] += 1;
         }
-        scatter(&s.scal, x, b);
+        let sk = scale[k - off];
+        let tol = 1e-12 * if sk > 0.0 { sk } else { 1.0 };
+        let (di, neg, pert) = if s.scal[k][1] == NONE {
+            let mut d = dk[0];
+            let pert = d.abs() < tol;
+            if pert {
+                // the sign its row calls for: + for a primal row, - for a multiplier row
+                d = if (s.scal[k][0] as usize) < n_primal { tol } else { -tol };
+            }
+            ([1.0 / d, 0.0, 0.0, 0.0], usize::from(d < 0.0), pert)
+        } else {
+            invert2(&dk, tol)
+        };
+        if !di.iter().all(|x| x.is_finite()) {
+            return Err(Failure::NotFinite);
+        }
+        dinv[k - off] = di;
+        stats.negative += neg;
+        stats.perturbed += usize::from(pert);
+    }
+    Ok(stats)
+}
+
+/// `D^-1 x` for one block.
+#[inline(always)]
+fn times(avx: bool, d: &B, x: [f64; 2]) -> [f64; 2] {
+    let _ = avx;
+    [d[0] * x[0] + d[1] * x[1], d[2] * x[0] + d[3] * x[1]]
+}
+
+/// Forward substitution over the columns `cols` of L: `x` holds the rows from `off` on; a
+/// column's entries in rows from `cut[1]` on go into `acc` (rows from `cut[1]`) instead when
+/// the columns are one of the two split groups.
+#[inline(never)]
+fn forward(
+    avx: bool,
+    s: &Symbolic,
+    lx: &[B],
+    cols: std::ops::Range<usize>,
+    x: &mut [[f64; 2]],
+    off: usize,
+    acc: &mut [[f64; 2]],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if avx {
+        // SAFETY: the caller checked that the CPU has AVX
+        return unsafe { forward_avx(s, lx, cols, x, off, acc) };
+    }
+    forward_body(s, lx, cols, x, off, acc, false)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn forward_avx(
+    s: &Symbolic,
+    lx: &[B],
+    cols: std::ops::Range<usize>,
+    x: &mut [[f64; 2]],
+    off: usize,
+    acc: &mut [[f64; 2]],
+) {
+    forward_body(s, lx, cols, x, off, acc, true)
+}
+
+#[inline(always)]
+fn forward_body(
+    s: &Symbolic,
+    lx: &[B],
+    cols: std::ops::Range<usize>,
+    x: &mut [[f64; 2]],
+    off: usize,
+    acc: &mut [[f64; 2]],
+    avx: bool,
+) {
+    let c1 = s.cut[1];
+    let (xp, ap) = (x.as_mut_ptr(), acc.as_mut_ptr());
+    for j in cols {
+        let xj = x[j - off];
+        let (p0, p2) = (s.lp[j], s.lp[j + 1]);
+        let p1 = if j < c1 { s.lt[j] } else { p2 };
+        for k in p0..p1 {
+            // SAFETY: the analysis checked that column j's rows before lt[j] lie in j's part
+            // (x holds it from `off`) and those after in the later rows (acc holds them from
+            // c1); k < lp[nb] = lx.len()
+            unsafe {
+                let xi = &mut *xp.add(*s.li.get_unchecked(k) as usize - off);
+                let u = block_vec(avx, lx.get_unchecked(k), xj);
+                *xi = [xi[0] - u[0], xi[1] - u[1]];
+            }
+        }
+        for k in p1..p2 {
+            // SAFETY: as above
+            unsafe {
+                let ai = &mut *ap.add(*s.li.get_unchecked(k) as usize - c1);
+                let u = block_vec(avx, lx.get_unchecked(k), xj);
+                *ai = [ai[0] + u[0], ai[1] + u[1]];
+            }
+        }
+    }
+}
+
+/// Backward substitution over the columns `cols` of L^T (last first): `x` holds the rows from
+/// `off` on, `xt` the rows from `cut[1]` on (already solved) for a split group's columns.
+#[inline(never)]
+fn backward(
+    avx: bool,
+    s: &Symbolic,
+    lx: &[B],
+    cols: std::ops::Range<usize>,
+    x: &mut [[f64; 2]],
+    off: usize,
+    xt: &[[f64; 2]],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if avx {
+        // SAFETY: the caller checked that the CPU has AVX
+        return unsafe { backward_avx(s, lx, cols, x, off, xt) };
+    }
+    backward_body(s, lx, cols, x, off, xt, false)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn backward_avx(
+    s: &Symbolic,
+    lx: &[B],
+    cols: std::ops::Range<usize>,
+    x: &mut [[f64; 2]],
+    off: usize,
+    xt: &[[f64; 2]],
+) {
+    backward_body(s, lx, cols, x, off, xt, true)
+}
+
+#[inline(always)]
+fn backward_body(
+    s: &Symbolic,
+    lx: &[B],
+    cols: std::ops::Range<usize>,
+    x: &mut [[f64; 2]],
+    off: usize,
+    xt: &[[f64; 2]],
+    avx: bool,
+) {
+    let c1 = s.cut[1];
+    for j in cols.rev() {
+        let mut xj = x[j - off];
+        let (p0, p2) = (s.lp[j], s.lp[j + 1]);
+        let p1 = if j < c1 { s.lt[j] } else { p2 };
+        for k in p0..p1 {
+            // SAFETY: as in `forward_body` (the analysis' check of the rows' parts)
+            unsafe {
+                let u = block_t_vec(
+                    avx,
+                    lx.get_unchecked(k),
+                    *x.get_unchecked(*s.li.get_unchecked(k) as usize - off),
+                );
+                xj = [xj[0] - u[0], xj[1] - u[1]];
+            }
+        }
+        for k in p1..p2 {
+            // SAFETY: as above
+            unsafe {
+                let u = block_t_vec(
+                    avx,
+                    lx.get_unchecked(k),
+                    *xt.get_unchecked(*s.li.get_unchecked(k) as usize - c1),
+                );
+                xj = [xj[0] - u[0], xj[1] - u[1]];
+            }
+        }
+        x[j - off] = xj;
+    }
+}
+
+/// `[l0 a0 + l1 a1, l2 a0 + l3 a1]`: the forward solve's block product (with AVX one product
+/// of four lanes and a horizontal sum of two, the same sums in the same order).
+#[inline(always)]
+fn block_vec(avx: bool, l: &B, a: [f64; 2]) -> [f64; 2] {
+    #[cfg(target_arch = "x86_64")]
+    if avx {
+        // SAFETY: the caller checked that the CPU has AVX
+        return unsafe { block_vec_avx(l, a) };
+    }
+    let _ = avx;
+    [l[0] * a[0] + l[1] * a[1], l[2] * a[0] + l[3] * a[1]]
+}
+
+/// `[l0 a0 + l2 a1, l1 a0 + l3 a1]` (the block transposed): the backward solve's product (with
+/// AVX one product of four lanes and a vertical sum of two halves, in the same order).
+#[inline(always)]
+fn block_t_vec(avx: bool, l: &B, a: [f64; 2]) -> [f64; 2] {
+    #[cfg(target_arch = "x86_64")]
+    if avx {
+        // SAFETY: the caller checked that the CPU has AVX
+        return unsafe { block_t_vec_avx(l, a) };
+    }
+    let _ = avx;
+    [l[0] * a[0] + l[2] * a[1], l[1] * a[0] + l[3] * a[1]]
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline]
+unsafe fn block_vec_avx(l: &B, a: [f64; 2]) -> [f64; 2] {
+    use std::arch::x86_64::*;
+    let mut r = [0.0; 2];
+    // SAFETY: l is 4 readable values, a and r 2
+    unsafe {
+        let a4 = _mm256_broadcast_pd(&_mm_loadu_pd(a.as_ptr()));
+        let p = _mm256_mul_pd(_mm256_loadu_pd(l.as_ptr()), a4);
+        _mm_storeu_pd(
+            r.as_mut_ptr(),
+            _mm_hadd_pd(_mm256_castpd256_pd128(p), _mm256_extractf128_pd::<1>(p)),
+        );
+    }
+    r
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline]
+unsafe fn block_t_vec_avx(l: &B, a: [f64; 2]) -> [f64; 2] {
+    use std::arch::x86_64::*;
+    let mut r = [0.0; 2];
+    // SAFETY: l is 4 readable values, r 2
+    unsafe {
+        // lanes [a0 a0 | a1 a1]: products [l0 a0, l1 a0 | l2 a1, l3 a1], halves added
+        let a4 = _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(_mm_set1_pd(a[0])), _mm_set1_pd(a[1]));
+        let p = _mm256_mul_pd(_mm256_loadu_pd(l.as_ptr()), a4);
+        _mm_storeu_pd(
+            r.as_mut_ptr(),
+            _mm_add_pd(_mm256_castpd256_pd128(p), _mm256_extractf128_pd::<1>(p)),
+        );
+    }
+    r
+}
+
+/// Below this many pivot blocks a factorization is not split over two threads.
+const SPLIT_MIN_BLOCKS: usize = 1000;
+
+/// Estimated cost of factoring each row of L in the order `perm` with elimination tree
+/// `parent` (in units of one block product): a fixed part per row (assembly, pivot), one per
+/// block of its pattern (its position in that column) and the column update it makes (as long
+/// as the column so far). Measured on the KKT matrices of the shipped scenarios, the fixed
+/// parts matter as much as the products: these fronts are small.
+fn row_costs(ap: &[usize], ai: &[usize], perm: &[usize], pinv: &[usize], parent: &[u32]) -> Vec<f64> {
+    let nb = perm.len();
+    let mut flag = vec![NONE; nb];
+    let mut so_far = vec![0u32; nb];
+    let mut cost = vec![0.0; nb];
+    for k in 0..nb {
+        flag[k] = k as u32;
+        let mut c = 3.0;
+        for &nbr in &ai[ap[perm[k]]..ap[perm[k] + 1]] {
+            let mut i = pinv[nbr];
+            if i >= k {
+                continue;
+            }
+            while flag[i] != k as u32 {
+                c += 1.0 + so_far[i] as f64;
+                so_far[i] += 1;
+                flag[i] = k as u32;
+                i = parent[i] as usize;
+            }
+        }
+        cost[k] = c;
+    }
+    cost
+}
+
+fn inverse(p: &[usize]) -> Vec<usize> {
+    let mut q = vec![0; p.len()];
+    for (k, &i) in p.iter().enumerate() {
+        q[i] = k;
+    }
+    q
+}
+
+/// Elimination tree (`parent[k] > k`, NONE at a root) and column counts of L for the
+/// symmetric pattern `ap`/`ai` (both triangles, no diagonal) in the order `perm` (Liu's
+/// algorithm with path marking).
+fn etree(ap: &[usize], ai: &[usize], perm: &[usize], pinv: &[usize]) -> (Vec<u32>, Vec<usize>) {
+    let nb = perm.len();
+    let mut parent = vec![NONE; nb];
+    let mut flag = vec![NONE; nb];
+    let mut lnz = vec![0usize; nb];
+    for k in 0..nb {
+        flag[k] = k as u32;
+        let old = perm[k];
+        for &nbr in &ai[ap[old]..ap[old + 1]] {
+            let mut i = pinv[nbr];
+            if i >= k {
+                continue;
+            }
+            while flag[i] != k as u32 {
+                if parent[i] == NONE {
+                    parent[i] = k as u32;
+                }
+                lnz[i] += 1;
+                flag[i] = k as u32;
+                i = parent[i] as usize;
+            }
+        }
+    }
+    (parent, lnz)
+}
+
+/// What [`order_for_two`] returns: the order, its inverse, elimination tree, column counts
+/// and the cut.
+type Split = (Vec<usize>, Vec<usize>, Vec<u32>, Vec<usize>, [usize; 2]);
+
+/// An order of the same blocks in three parts, `[0, cut[0])`, `[cut[0], cut[1])` and the rest,
+/// with no edge between the first two: their rows can then be factored (and their columns
+/// solved) on two threads, the rest after both. Built from the elimination tree of `perm`:
+///
+/// - two groups of whole subtrees when the tree has them (the same tree, so the same fill);
+/// - else, on a tree with one long spine (the minimum degree order eliminates a banded matrix
+///   from one end, as it does the relaxed problems), a cut at a spine node `s`: its subtree
+///   first (in its order), then the blocks after it by minimum degree on their own graph plus
+///   the separator as a clique, then the separator: the neighbours of the subtree outside it
+///   (`s`'s column of L). The clique makes the order leave the separator's neighbours for
+///   last; eliminated early they tie the separator to the whole front after them, and its
+///   rows, factored after both parts on one thread, cost as much as a part (measured: 18% of
+///   the pattern). The cut is tried where the subtree holds half the work, then, if the parts
+///   differ by more than 10%, where they should cost the same at the densities measured.
+///
+/// Taken only when the longer of the two parts plus the rest costs at most 0.8 of the
+/// factorization in `perm` ([`row_costs`]) and the fill grows by less than half. The order
+/// does not depend on the number of threads, so neither do the results.
+fn order_for_two(ap: &[usize], ai: &[usize], perm: &[usize], parent: &[u32], lnz: &[usize]) -> Option<Split> {
+    let nb = perm.len();
+    let pinv = inverse(perm);
+    let own = row_costs(ap, ai, perm, &pinv, parent);
+    let mut w = own.clone();
+    for k in 0..nb {
+        if parent[k] != NONE {
+            w[parent[k] as usize] += w[k];
+        }
+    }
+    let total: f64 = own.iter().sum();
+    let fill: usize = lnz.iter().sum();
+    // children of each node: kid[kp[j]..kp[j + 1]]
+    let mut kp = vec![0usize; nb + 1];
+    for &p in parent.iter().filter(|&&p| p != NONE) {
+        kp[p as usize + 1] += 1;
+    }
+    for j in 0..nb {
+        kp[j + 1] += kp[j];
+    }
+    let mut kid = vec![0usize; kp[nb]];
+    let mut at = kp.clone();
+    for k in 0..nb {
+        if parent[k] != NONE {
+            kid[at[parent[k] as usize]] = k;
+            at[parent[k] as usize] += 1;
+        }
+    }
+    let kids = |j: usize| &kid[kp[j]..kp[j + 1]];
+    // the order's tree, counts and the work of its three parts
+    let evaluate = |order: Vec<usize>, cut: [usize; 2]| {
+        let pinv = inverse(&order);
+        let (par, cnt) = etree(ap, ai, &order, &pinv);
+        let rc = row_costs(ap, ai, &order, &pinv, &par);
+        let work = |r: std::ops::Range<usize>| rc[r].iter().sum::<f64>();
+        let parts = [work(0..cut[0]), work(cut[0]..cut[1]), work(cut[1]..nb)];
+        let ok = cnt.iter().sum::<usize>() * 2 < fill * 3 && parts[0].max(parts[1]) + parts[2] <= 0.8 * total;
+        ((order, pinv, par, cnt, cut), parts, ok)
+    };
+    // two groups of whole subtrees: open the heaviest subtree while the two bins (filled
+    // heaviest first) stay unbalanced and little work moves to the top
+    let mut cand: Vec<usize> = (0..nb).filter(|&k| parent[k] == NONE).collect();
+    let mut top = 0.0;
+    for _ in 0..64 {
+        cand.sort_unstable_by(|&a, &b| w[b].total_cmp(&w[a]));
+        let mut bins = [0.0f64; 2];
+        let mut bin = Vec::with_capacity(cand.len());
+        for &c in &cand {
+            let i = usize::from(bins[1] < bins[0]);
+            bins[i] += w[c];
+            bin.push(i as u8);
+        }
+        if bins[0].max(bins[1]) + top <= 0.6 * total {
+            let mut group = vec![2u8; nb];
+            for (&r, &b) in cand.iter().zip(&bin) {
+                group[r] = b;
+            }
+            // a node below a chosen root takes its group (parents come after their children)
+            for k in (0..nb).rev() {
+                if group[k] == 2 && parent[k] != NONE && group[parent[k] as usize] != 2 {
+                    group[k] = group[parent[k] as usize];
+                }
+            }
+            let mut order: Vec<usize> = Vec::with_capacity(nb);
+            let mut cut = [0; 2];
+            for g in 0..3u8 {
+                order.extend((0..nb).filter(|&k| group[k] == g).map(|k| perm[k]));
+                if g < 2 {
+                    cut[g as usize] = order.len();
+                }
+            }
+            let (sp, _, ok) = evaluate(order, cut);
+            return ok.then_some(sp);
+        }
+        if cand.is_empty() || top > 0.1 * total {
+            break;
+        }
+        let h = cand.remove(0);
+        top += own[h];
+        cand.extend_from_slice(kids(h));
+    }
+    let root = (0..nb)
+        .filter(|&k| parent[k] == NONE)
+        .max_by(|&a, &b| w[a].total_cmp(&w[b]))?;
+    // the order cut at the spine node whose subtree holds at most `x` of the work
+    let cut_at = |x: f64| -> Option<(Vec<usize>, [usize; 2], f64)> {
+        let mut s = root;
+        while w[s] > x {
+            s = *kids(s).iter().max_by(|&&a, &&b| w[a].total_cmp(&w[b]))?;
+        }
+        // the subtree of s (descendants come before s; walk down from s)
+        let mut inside = vec![false; nb];
+        inside[s] = true;
+        for k in (0..s).rev() {
+            inside[k] = parent[k] != NONE && (parent[k] as usize) <= s && inside[parent[k] as usize];
+        }
+        let mut sep = vec![false; nb];
+        for k in (0..=s).filter(|&k| inside[k]) {
+            for &nbr in &ai[ap[perm[k]]..ap[perm[k] + 1]] {
+                if !inside[pinv[nbr]] {
+                    sep[pinv[nbr]] = true;
+                }
+            }
+        }
+        let mut order: Vec<usize> = (0..nb).filter(|&k| inside[k]).map(|k| perm[k]).collect();
+        let c0 = order.len();
+        // the rest by minimum degree on its own graph plus the separator as a clique
+        let nr = (0..nb).filter(|&k| !inside[k] && !sep[k]).count();
+        let rest: Vec<usize> = (0..nb)
+            .filter(|&k| !inside[k] && !sep[k])
+            .chain((0..nb).filter(|&k| sep[k]))
+            .map(|k| perm[k])
+            .collect();
+        let mut local = vec![NONE; nb];
+        for (i, &b) in rest.iter().enumerate() {
+            local[b] = i as u32;
+        }
+        let mut sp = vec![0usize; rest.len() + 1];
+        let mut si: Vec<usize> = Vec::new();
+        for (i, &b) in rest.iter().enumerate() {
+            let from = si.len();
+            si.extend(
+                ai[ap[b]..ap[b + 1]]
+                    .iter()
+                    .filter(|&&x| local[x] != NONE)
+                    .map(|&x| local[x] as usize),
+            );
+            if i >= nr {
+                si.extend((nr..rest.len()).filter(|&j| j != i));
+                si[from..].sort_unstable();
+                let mut keep = from;
+                for q in from..si.len() {
+                    if q == from || si[q] != si[q - 1] {
+                        si[keep] = si[q];
+                        keep += 1;
+                    }
+                }
+                si.truncate(keep);
+            }
+            sp[i + 1] = si.len();
+        }
+        let sub = amd::order(rest.len(), &sp, &si, &amd::Control::default()).ok()?.0;
+        order.extend(sub.iter().filter(|&&i| i < nr).map(|&i| rest[i]));
+        let c1 = order.len();
+        order.extend((0..nb).filter(|&k| sep[k]).map(|k| perm[k]));
+        (c0 > 0 && c1 > c0).then_some((order, [c0, c1], w[s]))
+    };
+    let (order, cut, ws) = cut_at(0.5 * total)?;
+    let (first, parts, ok) = evaluate(order, cut);
+    // the second part's work per unit of the original order's work there
+    let rho = parts[1] / (total - ws).max(1.0);
+    let x = total * rho / (1.0 + rho);
+    let second = if (parts[0] - parts[1]).abs() > 0.1 * parts[0].max(parts[1]) {
+        cut_at(x).map(|(o, c, _)| evaluate(o, c))
+    } else {
+        None
+    };
+    let score = |p: &[f64; 3]| p[0].max(p[1]) + p[2];
+    match second {
+        Some((sp, p2, true)) if !ok || score(&p2) < score(&parts) => Some(sp),
+        _ => ok.then_some(first),
     }
 }
 
@@ -646,46 +1204,34 @@ fn scatter(scal: &[[u32; 2]], x: &[[f64; 2]], b: &mut [f64]) {
 /// product runs in one 256-bit register; the lanes compute exactly `mul`'s sums of products in
 /// its order (no fused multiply-add), so both forms give the same bits.
 #[inline(always)]
-fn column_update(avx: bool, z: &mut [B], li: &[u32], lx: &[B], w: &B) {
+fn column_update(avx: bool, z: &mut [B], off: usize, li: &[u32], lx: &[B], w: &B) {
     #[cfg(target_arch = "x86_64")]
     if avx {
         // SAFETY: the caller checked that the CPU has AVX
-        unsafe { column_update_avx(z, li, lx, w) };
+        unsafe { column_update_avx(z, off, li, lx, w) };
         return;
     }
     let _ = avx;
     for (&i, l) in li.iter().zip(lx) {
         let u = mul(l, w);
-        let zi = &mut z[i as usize];
+        let zi = &mut z[i as usize - off];
         for q in 0..4 {
             zi[q] -= u[q];
         }
     }
 }
 
-/// `[l0 a0 + l1 a1, l2 a0 + l3 a1]` for the block `l` and the pair `a` (in both halves of
-/// `a4`): the forward solve's and the D solve's block product, summed as `solve_body` sums it.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx")]
 #[inline]
-unsafe fn block_times(l: &B, a4: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m128d {
-    use std::arch::x86_64::*;
-    // SAFETY: l is 4 readable values
-    let p = _mm256_mul_pd(unsafe { _mm256_loadu_pd(l.as_ptr()) }, a4);
-    _mm_hadd_pd(_mm256_castpd256_pd128(p), _mm256_extractf128_pd::<1>(p))
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx")]
-#[inline]
-unsafe fn column_update_avx(z: &mut [B], li: &[u32], lx: &[B], w: &B) {
+unsafe fn column_update_avx(z: &mut [B], off: usize, li: &[u32], lx: &[B], w: &B) {
     use std::arch::x86_64::*;
     // mul(l, w) = [l0 w0 + l1 w2, l0 w1 + l1 w3, l2 w0 + l3 w2, l2 w1 + l3 w3]
     //           = [l0 l0 l2 l2] * [w0 w1 w0 w1] + [l1 l1 l3 l3] * [w2 w3 w2 w3]
     let wa = _mm256_setr_pd(w[0], w[1], w[0], w[1]);
     let wb = _mm256_setr_pd(w[2], w[3], w[2], w[3]);
     for (&i, l) in li.iter().zip(lx) {
-        let zi = &mut z[i as usize];
+        let zi = &mut z[i as usize - off];
         // SAFETY: `l` and `zi` are [f64; 4]: 32 readable (and, for zi, writable) bytes
         unsafe {
             let lv = _mm256_loadu_pd(l.as_ptr());
@@ -837,9 +1383,8 @@ mod tests {
             let mut q = Kkt::new(a.nrows(), np, ri, ci).unwrap();
             p.sym = Some(p.analyse(&v));
             q.sym = Some(q.analyse(&v));
-            let sp = p.numeric_body(&v, false).unwrap();
-            // SAFETY: has_avx() above
-            let sq = unsafe { q.numeric_avx(&v) }.unwrap();
+            let sp = p.numeric(&v, false).unwrap();
+            let sq = q.numeric(&v, true).unwrap();
             assert_eq!(sp, sq);
             let bits = |k: &Kkt| {
                 k.lx.iter()
@@ -851,13 +1396,126 @@ mod tests {
             assert_eq!(bits(&p), bits(&q), "seed {seed}: factors differ");
             let mut xp: Vec<f64> = (0..a.nrows()).map(|i| (i as f64 * 0.37).sin()).collect();
             let mut xq = xp.clone();
-            p.solve_body(&mut xp);
-            // SAFETY: as above
-            unsafe { q.solve_avx(&mut xq) };
+            p.solve_with(&mut xp, false);
+            q.solve_with(&mut xq, true);
             assert!(
                 xp.iter().zip(&xq).all(|(x, y)| x.to_bits() == y.to_bits()),
                 "seed {seed}: solves differ"
             );
+        }
+    }
+
+    /// `a x` for lower-triangle triplets (each off-diagonal entry applies twice).
+    fn sym_mul(ri: &[u32], ci: &[u32], v: &[f64], x: &[f64]) -> Vec<f64> {
+        let mut y = vec![0.0; x.len()];
+        for ((&i, &j), &a) in ri.iter().zip(ci).zip(v) {
+            let (i, j) = (i as usize, j as usize);
+            y[i] += a * x[j];
+            if i != j {
+                y[j] += a * x[i];
+            }
+        }
+        y
+    }
+
+    /// Two such chains side by side (block-diagonal): the tree has two subtrees.
+    fn two_chains(steps: usize, seed: u64) -> (Vec<u32>, Vec<u32>, Vec<f64>, usize, usize) {
+        let (r1, c1, v1, np1, a1) = kkt(steps, seed);
+        let (r2, c2, v2, np2, a2) = kkt(steps, seed + 1);
+        let (n1, m1, n2) = (a1.nrows(), a1.nrows() - np1, a2.nrows());
+        // primal rows of both first, then the multiplier rows of both
+        let map1 = |i: u32| if (i as usize) < np1 { i } else { i + np2 as u32 };
+        let map2 = |i: u32| {
+            if (i as usize) < np2 {
+                i + np1 as u32
+            } else {
+                i + (np1 + m1) as u32
+            }
+        };
+        let (mut ri, mut ci, mut v) = (vec![], vec![], vec![]);
+        for ((&i, &j), &x) in r1.iter().zip(&c1).zip(&v1) {
+            ri.push(map1(i));
+            ci.push(map1(j));
+            v.push(x);
+        }
+        for ((&i, &j), &x) in r2.iter().zip(&c2).zip(&v2) {
+            ri.push(map2(i));
+            ci.push(map2(j));
+            v.push(x);
+        }
+        (ri, ci, v, np1 + np2, n1 + n2)
+    }
+
+    /// Long horizons are cut in two (a spine cut for one chain, two subtrees for two): the same
+    /// inertia as the order in one part, a small residual, and the same bits whichever thread
+    /// runs which half, with and without AVX.
+    #[test]
+    fn a_horizon_cut_in_two_factors_and_solves_like_one_part() {
+        let cases = [
+            {
+                let (ri, ci, v, np, a) = kkt(700, 17);
+                (ri, ci, v, np, a.nrows())
+            },
+            two_chains(400, 29),
+        ];
+        for (case, (ri, ci, v, np, n)) in cases.into_iter().enumerate() {
+            let mut one = Kkt::new(n, np, ri.clone(), ci.clone()).unwrap();
+            one.split = false;
+            let s1 = one.factor(&v).unwrap();
+            let mut two = Kkt::new(n, np, ri.clone(), ci.clone()).unwrap();
+            let s2 = two.factor(&v).unwrap();
+            let cut = two.sym.as_ref().unwrap().cut;
+            assert!(cut[0] > 0 && cut[1] > cut[0], "case {case}: no cut ({cut:?})");
+            assert_eq!(s1.negative, s2.negative, "case {case}");
+            // each block's scale (its largest entry, which sets its pivot tolerance) is the
+            // same in both orders
+            let scales = |k: &Kkt| {
+                let mut m: Vec<(u32, u64)> = k
+                    .sym
+                    .as_ref()
+                    .unwrap()
+                    .scal
+                    .iter()
+                    .zip(&k.work.scale)
+                    .map(|(sc, x)| (sc[0], x.to_bits()))
+                    .collect();
+                m.sort_unstable();
+                m
+            };
+            assert!(scales(&one) == scales(&two), "case {case}: row scales differ");
+            assert_eq!((s1.perturbed, s2.perturbed), (0, 0), "case {case}");
+            let rhs: Vec<f64> = (0..n).map(|i| (i as f64 * 0.61).cos()).collect();
+            let mut x = rhs.clone();
+            two.solve(&mut x);
+            let ax = sym_mul(&ri, &ci, &v, &x);
+            let scale = v.iter().fold(0.0f64, |m, a| m.max(a.abs())) * x.iter().fold(0.0f64, |m, a| m.max(a.abs()));
+            let res = ax.iter().zip(&rhs).fold(0.0f64, |m, (a, b)| m.max((a - b).abs())) / scale;
+            assert!(res < 1e-14, "case {case}: relative residual {res}");
+            let bits = |k: &Kkt, x: &[f64]| {
+                k.lx.iter()
+                    .chain(&k.dinv)
+                    .flatten()
+                    .chain(x)
+                    .map(|x| x.to_bits())
+                    .collect::<Vec<_>>()
+            };
+            let reference = bits(&two, &x);
+            for (threads, avx) in [(false, false), (false, true), (true, false)] {
+                if avx && !has_avx() {
+                    continue;
+                }
+                crate::par::enable(threads);
+                let mut k = Kkt::new(n, np, ri.clone(), ci.clone()).unwrap();
+                k.sym = Some(k.analyse(&v));
+                k.numeric(&v, avx).unwrap();
+                let mut y = rhs.clone();
+                k.solve_with(&mut y, avx);
+                crate::par::enable(true);
+                assert!(
+                    bits(&k, &y) == reference,
+                    "case {case}: threads {threads} avx {avx} differ"
+                );
+            }
         }
     }
 

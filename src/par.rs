@@ -1,0 +1,228 @@
+//! Two-way fork-join on one helper thread, for the few places where a solve's work splits into
+//! two independent halves of a fraction of a millisecond each (the `ldl` factorization and
+//! solves of a horizon cut in two).
+//!
+//! A thread per call would cost more than such a half (spawning is tens of microseconds), so
+//! one helper thread lives for the whole process: [`join`] posts the second half to it, runs
+//! the first half itself, and then takes the second half back if the helper has not started it
+//! (a helper that is asleep, or has no core because the machine is busy, never delays the
+//! caller by more than the half it did not do). Between jobs the helper spins for
+//! [`SPIN`] before it sleeps, since Ipopt asks for the next factorization or solve within
+//! microseconds; then a post wakes it with one system call.
+//!
+//! The helper is started at the first [`join`] when the machine has two or more cores and
+//! `MUXOCP_THREADS` is not `1` (batch runs set it for their child processes when they run
+//! several at once). Only one caller at a time uses it; another thread that calls [`join`]
+//! meanwhile runs both halves itself. Which thread runs a half never changes its result.
+
+use std::cell::UnsafeCell;
+use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::thread::Thread;
+use std::time::{Duration, Instant};
+
+/// How long the helper waits for the next job before it sleeps.
+pub const SPIN: Duration = Duration::from_micros(200);
+
+const IDLE: u32 = 0;
+const POSTED: u32 = 1;
+const RUNNING: u32 = 2;
+const DONE: u32 = 3;
+
+/// A type-erased pointer to a job on the caller's stack.
+#[derive(Clone, Copy)]
+struct JobRef {
+    data: *const (),
+    call: unsafe fn(*const ()),
+}
+
+struct Helper {
+    state: AtomicU32,
+    /// written by the caller before POSTED, read by the helper after it took POSTED
+    job: UnsafeCell<Option<JobRef>>,
+    /// a caller is using the helper
+    busy: AtomicBool,
+    thread: Thread,
+}
+
+// SAFETY: `job` is only written while `state` is IDLE by the one caller holding `busy`, and
+// only read by the helper after it moved `state` from POSTED to RUNNING (acquire/release).
+unsafe impl Sync for Helper {}
+unsafe impl Send for Helper {}
+
+fn helper() -> Option<&'static Helper> {
+    static HELPER: OnceLock<Option<&'static Helper>> = OnceLock::new();
+    *HELPER.get_or_init(|| {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let off = std::env::var_os("MUXOCP_THREADS").is_some_and(|v| v == "1");
+        if cores < 2 || off {
+            return None;
+        }
+        let slot: &'static OnceLock<&'static Helper> = Box::leak(Box::new(OnceLock::new()));
+        let t = std::thread::Builder::new()
+            .name("mux-ocp-helper".into())
+            .spawn(move || {
+                let h = loop {
+                    match slot.get() {
+                        Some(h) => break *h,
+                        None => std::thread::park(),
+                    }
+                };
+                work(h)
+            })
+            .ok()?;
+        let h: &'static Helper = Box::leak(Box::new(Helper {
+            state: AtomicU32::new(IDLE),
+            job: UnsafeCell::new(None),
+            busy: AtomicBool::new(false),
+            thread: t.thread().clone(),
+        }));
+        let _ = slot.set(h);
+        t.thread().unpark();
+        Some(h)
+    })
+}
+
+fn work(h: &'static Helper) -> ! {
+    loop {
+        let t0 = Instant::now();
+        let mut spins = 0u32;
+        while h.state.load(Ordering::Acquire) != POSTED {
+            std::hint::spin_loop();
+            spins += 1;
+            if spins.is_multiple_of(64) && t0.elapsed() > SPIN {
+                // a post after this check unparks us (park returns at once on a pending token)
+                if h.state.load(Ordering::Acquire) != POSTED {
+                    std::thread::park();
+                }
+                break;
+            }
+        }
+        if h.state
+            .compare_exchange(POSTED, RUNNING, Ordering::AcqRel, Ordering::Acquire)
+            .is_ok()
+        {
+            // SAFETY: the caller wrote the job before POSTED and waits for DONE before its stack
+            // frame (which the job points into) goes away
+            unsafe {
+                if let Some(j) = *h.job.get() {
+                    (j.call)(j.data);
+                }
+            }
+            h.state.store(DONE, Ordering::Release);
+        }
+    }
+}
+
+/// Run `a` and `b`, `b` on the helper thread when it is free and starts in time; returns both
+/// results. A panic in either is resumed here after both have finished.
+pub fn join<RA, RB>(a: impl FnOnce() -> RA + Send, b: impl FnOnce() -> RB + Send) -> (RA, RB)
+where
+    RA: Send,
+    RB: Send,
+{
+    let Some(h) = helper().filter(|_| ENABLED.load(Ordering::Relaxed)).filter(|h| {
+        h.busy
+            .compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed)
+            .is_ok()
+    }) else {
+        return (a(), b());
+    };
+    struct Job<F, R> {
+        f: Option<F>,
+        r: Option<std::thread::Result<R>>,
+    }
+    unsafe fn call<F: FnOnce() -> R, R>(p: *const ()) {
+        // SAFETY: `p` is the `Job<F, R>` of the `join` frame that posted it, alive until DONE,
+        // and only this call touches it meanwhile
+        let job = unsafe { &mut *(p as *mut Job<F, R>) };
+        if let Some(f) = job.f.take() {
+            job.r = Some(catch_unwind(AssertUnwindSafe(f)));
+        }
+    }
+    fn job_ref<F: FnOnce() -> R, R>(job: &mut Job<F, R>) -> JobRef {
+        JobRef {
+            data: job as *mut Job<F, R> as *const (),
+            call: call::<F, R>,
+        }
+    }
+    let mut job = Job { f: Some(b), r: None };
+    let jr = job_ref(&mut job);
+    // SAFETY: state is IDLE and we hold `busy`: the helper does not read `job` now
+    unsafe { *h.job.get() = Some(jr) };
+    h.state.store(POSTED, Ordering::Release);
+    h.thread.unpark();
+    let ra = catch_unwind(AssertUnwindSafe(a));
+    if h.state
+        .compare_exchange(POSTED, IDLE, Ordering::AcqRel, Ordering::Acquire)
+        .is_ok()
+    {
+        // the helper had not started: do it here
+        // SAFETY: the helper can no longer take the job
+        unsafe { (jr.call)(jr.data) };
+    } else {
+        let mut spins = 0u32;
+        while h.state.load(Ordering::Acquire) != DONE {
+            std::hint::spin_loop();
+            spins += 1;
+            if spins > 1 << 12 {
+                std::thread::yield_now();
+            }
+        }
+        h.state.store(IDLE, Ordering::Release);
+    }
+    // SAFETY: the job is finished; nobody else refers to it
+    unsafe { *h.job.get() = None };
+    h.busy.store(false, Ordering::Release);
+    let rb = job.r.take().expect("the second half ran");
+    match (ra, rb) {
+        (Ok(a), Ok(b)) => (a, b),
+        (Err(e), _) | (_, Err(e)) => resume_unwind(e),
+    }
+}
+
+static ENABLED: AtomicBool = AtomicBool::new(true);
+
+/// Whether [`join`] may run its halves on two threads (the helper exists and is enabled).
+pub fn available() -> bool {
+    ENABLED.load(Ordering::Relaxed) && helper().is_some()
+}
+
+/// Let [`join`] use the helper (the default) or not: a benchmark compares both in one process.
+pub fn enable(on: bool) {
+    ENABLED.store(on, Ordering::Relaxed);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn both_halves_run_and_return_their_results() {
+        for i in 0..2000u64 {
+            let mut v = vec![0u64; 64];
+            let (l, r) = v.split_at_mut(32);
+            let (a, b) = join(
+                || {
+                    l.iter_mut().for_each(|x| *x = i);
+                    1
+                },
+                || {
+                    r.iter_mut().for_each(|x| *x = i + 1);
+                    2
+                },
+            );
+            assert_eq!((a, b), (1, 2));
+            assert!(v[..32].iter().all(|&x| x == i) && v[32..].iter().all(|&x| x == i + 1));
+        }
+    }
+
+    #[test]
+    fn a_panic_in_the_second_half_reaches_the_caller() {
+        let r = catch_unwind(|| join(|| 1, || -> i32 { panic!("second") }));
+        assert!(r.is_err());
+        // the helper is usable again
+        assert_eq!(join(|| 3, || 4), (3, 4));
+    }
+}
