@@ -748,6 +748,52 @@ mod tests {
         }
     }
 
+    /// The callbacks of a long horizon run in two halves (on two threads when there are two):
+    /// the same Jacobian and Hessian, bit for bit, as one part on one thread.
+    #[test]
+    fn callbacks_in_two_halves_give_the_bits_of_one() {
+        use crate::ipopt::Nlp;
+        let (ens, mask) = {
+            let (mut e, _) = small_with_state_cost("quick_satellites.toml");
+            e.n = 700;
+            let mask = (0..e.n)
+                .map(|t| (0..e.plants.len()).map(|i| i == t % 2).collect())
+                .collect();
+            (e, mask)
+        };
+        for form in [Formulation::Relax, Formulation::Schedule(mask)] {
+            let mut one = build(&ens, &form);
+            one.nlp.split_callbacks = false;
+            let x: Vec<f64> = point(&ens, &one)
+                .iter()
+                .enumerate()
+                .map(|(k, v)| v + 0.05 * (k as f64 * 0.7).cos())
+                .collect();
+            let lam: Vec<f64> = (0..one.nlp.m()).map(|r| (r as f64 * 1.3).sin()).collect();
+            let (nj, nh) = (one.nlp.jac_nnz(), one.nlp.hess_nnz());
+            let eval = |nlp: &mut ElementNlp| {
+                let (mut j, mut h) = (vec![0.0; nj], vec![0.0; nh]);
+                for _ in 0..2 {
+                    nlp.jac_values(&x, &mut j);
+                    nlp.hess_values(&x, 0.7, &lam, &mut h);
+                }
+                j.iter().chain(&h).map(|v| v.to_bits()).collect::<Vec<u64>>()
+            };
+            let reference = eval(&mut one.nlp);
+            for threads in [true, false] {
+                crate::par::enable(threads);
+                let mut two = build(&ens, &form);
+                let bits = eval(&mut two.nlp);
+                crate::par::enable(true);
+                assert!(two.nlp.elements.len() >= 1000, "too few elements to split");
+                assert!(
+                    bits == reference,
+                    "{form:?}: halves (threads {threads}) differ from one part"
+                );
+            }
+        }
+    }
+
     #[test]
     fn closed_form_derivatives_equal_dual_numbers() {
         use crate::ipopt::Nlp;

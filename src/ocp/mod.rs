@@ -520,7 +520,7 @@ pub struct ElementNlp {
     /// takes dual numbers everywhere (the tests compare the two).
     pub closed_form: bool,
     /// Called once per iteration with Ipopt's info; return false to stop.
-    pub on_iter: Option<Box<dyn FnMut(&ipopt::IterInfo) -> bool>>,
+    pub on_iter: Option<Box<dyn FnMut(&ipopt::IterInfo) -> bool + Send + Sync>>,
     /// Drop the w v curvature from the Hessian once Ipopt has had to correct the inertia of
     /// its KKT matrix (see [`Kind::is_wv_pair`]). The gradients stay exact, so the solution is
     /// still a KKT point to Ipopt's tolerance; only the Newton steps change.
@@ -530,6 +530,51 @@ pub struct ElementNlp {
     /// Input matrix B (nx x nu, row-major) of each plant: every model's control enters as B u
     /// with B constant ([`Model::constant_input_matrix`]).
     input_b: Vec<Option<Vec<f64>>>,
+    /// How the Jacobian and Hessian callbacks split the elements over two threads (worked out
+    /// at the first evaluation).
+    halves: Option<Halves>,
+    /// Let the callbacks split the elements (the default; tests compare with one part).
+    pub split_callbacks: bool,
+}
+
+/// Below this many elements the callbacks run on one thread (a half would cost less than
+/// handing it over).
+const HALVES_MIN_ELEMENTS: usize = 1000;
+
+/// The elements cut in two at `m` for the callbacks: the halves write disjoint Jacobian
+/// slots (every row belongs to one element); Hessian slots of both halves (`shared`) get the
+/// second half's terms after the first half's, in its order, so the sums are those of one
+/// thread, bit for bit.
+struct Halves {
+    m: usize,
+    shared: Vec<bool>,
+}
+
+/// Where a callback's terms go: straight into the output (`v[slot] += d`), or, for the
+/// second half's terms on shared slots, into `later`, applied after both halves.
+struct Sink<'a> {
+    v: *mut f64,
+    len: usize,
+    shared: Option<(&'a [bool], &'a mut Vec<(u32, f64)>)>,
+}
+
+// SAFETY: the two sinks of one call write disjoint slots (the Halves invariant above); the
+// output outlives the call
+unsafe impl Send for Sink<'_> {}
+
+impl Sink<'_> {
+    #[inline(always)]
+    fn add(&mut self, slot: usize, d: f64) {
+        if let Some((sh, later)) = &mut self.shared
+            && sh[slot]
+        {
+            later.push((slot as u32, d));
+            return;
+        }
+        assert!(slot < self.len);
+        // SAFETY: slot < len; no other thread writes this slot during the call
+        unsafe { *self.v.add(slot) += d };
+    }
 }
 
 /// The local structure of an element of `kind` with `size` = (variables, rows), given the
@@ -822,6 +867,8 @@ impl Builder {
             convexify_on_inertia: false,
             convexified_at: None,
             input_b,
+            halves: None,
+            split_callbacks: true,
         }
     }
 }
@@ -871,12 +918,28 @@ impl ElementNlp {
     /// Adds the Jacobian columns of the nonlinear local variables (`nonlinear`) or of the
     /// others (constant columns) at scaled x to `v`.
     fn jac_columns(&self, x: &[f64], v: &mut [f64], nonlinear: bool) {
+        let (vp, len) = (v.as_mut_ptr(), v.len());
+        let sink = |shared| Sink { v: vp, len, shared };
+        match &self.halves {
+            Some(h) => {
+                let (a, b) = self.elements.split_at(h.m);
+                let (mut s0, mut s1) = (sink(None), sink(None));
+                crate::par::join(
+                    || self.jac_columns_in(a, x, &mut s0, nonlinear),
+                    || self.jac_columns_in(b, x, &mut s1, nonlinear),
+                );
+            }
+            None => self.jac_columns_in(&self.elements, x, &mut sink(None), nonlinear),
+        }
+    }
+    /// [`ElementNlp::jac_columns`] of the elements `els`.
+    fn jac_columns_in(&self, els: &[Element], x: &[f64], v: &mut Sink, nonlinear: bool) {
         let mut y = [0.0; MAXV];
         let mut cols = [0usize; MAXV];
         let mut jx = [0.0; MAXR * MAXR];
         let mut yd = [Dual64::from_re(0.0); MAXV];
         let mut out = [Dual64::from_re(0.0); MAXR];
-        for e in self.elements.iter().filter(|e| !e.objective) {
+        for e in els.iter().filter(|e| !e.objective) {
             let nv = e.nv as usize;
             let jvars = &self.jvars[e.j0 as usize..e.j0 as usize + e.nj as usize];
             let nc = if nonlinear {
@@ -903,7 +966,7 @@ impl ElementNlp {
             let mut add = |r: usize, k: usize, d: f64| {
                 let s = js[r * nv + k];
                 if s != NO_SLOT {
-                    v[s as usize] += d;
+                    v.add(s as usize, d);
                 }
             };
             let mut nc = nc;
@@ -1084,6 +1147,7 @@ impl ipopt::Nlp for ElementNlp {
         // Columns of variables that enter linearly are constant (a dynamics row
         // x_{t+1,r} - f_r in x_{t+1}, controls through a constant input matrix, sums):
         // evaluated once, copied afterwards; only the nonlinear columns get dual passes.
+        self.ensure_halves();
         match &self.jac_const {
             Some(c) => v.copy_from_slice(c),
             None => {
@@ -1100,6 +1164,62 @@ impl ipopt::Nlp for ElementNlp {
     }
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
         v.iter_mut().for_each(|a| *a = 0.0);
+        self.ensure_halves();
+        let (vp, len) = (v.as_mut_ptr(), v.len());
+        let sink = |shared| Sink { v: vp, len, shared };
+        let this = &*self;
+        match &this.halves {
+            Some(h) => {
+                let (a, b) = this.elements.split_at(h.m);
+                let mut later = Vec::new();
+                let (mut s0, mut s1) = (sink(None), sink(Some((&h.shared[..], &mut later))));
+                crate::par::join(
+                    || this.hess_in(a, x, sigma, lambda, &mut s0),
+                    || this.hess_in(b, x, sigma, lambda, &mut s1),
+                );
+                // the second half's terms on shared slots, in its order, after the first's
+                for (slot, d) in later {
+                    v[slot as usize] += d;
+                }
+            }
+            None => this.hess_in(&this.elements, x, sigma, lambda, &mut sink(None)),
+        }
+    }
+    fn intermediate(&mut self, info: &ipopt::IterInfo) -> bool {
+        if self.convexify_on_inertia && self.convexified_at.is_none() && info.regularization > 0.0 {
+            self.convexified_at = Some(info.iter.max(0) as usize);
+        }
+        match self.on_iter.as_mut() {
+            Some(f) => f(info),
+            None => true,
+        }
+    }
+}
+
+impl ElementNlp {
+    /// Work out [`Halves`] once (the pattern is fixed from the first evaluation on).
+    fn ensure_halves(&mut self) {
+        if self.halves.is_some() || !self.split_callbacks || self.elements.len() < HALVES_MIN_ELEMENTS {
+            return;
+        }
+        let m = self.elements.len() / 2;
+        let mut first = vec![false; self.hess_rows.len()];
+        for e in &self.elements[..m] {
+            for p in &self.pairs[e.p0 as usize..(e.p0 + e.np) as usize] {
+                first[p.slot as usize] = true;
+            }
+        }
+        let mut shared = vec![false; self.hess_rows.len()];
+        for e in &self.elements[m..] {
+            for p in &self.pairs[e.p0 as usize..(e.p0 + e.np) as usize] {
+                shared[p.slot as usize] = first[p.slot as usize];
+            }
+        }
+        // (Jacobian slots are never shared: each row is one element's)
+        self.halves = Some(Halves { m, shared });
+    }
+    /// The Hessian terms of the elements `els`.
+    fn hess_in(&self, els: &[Element], x: &[f64], sigma: f64, lambda: &[f64], v: &mut Sink) {
         let mut y = [0.0; MAXV];
         // after the switch the w v pairs are left out (see `convexify_on_inertia`)
         let convex = self.convexified_at.is_some();
@@ -1109,7 +1229,7 @@ impl ipopt::Nlp for ElementNlp {
         let mut hx = [0.0; MAXR * MAXR];
         let mut yd = [HyperDual64::from_re(0.0); MAXV];
         let mut out = [HyperDual64::from_re(0.0); MAXR];
-        for e in &self.elements {
+        for e in els {
             if e.np == 0 {
                 continue;
             }
@@ -1149,14 +1269,14 @@ impl ipopt::Nlp for ElementNlp {
                 let (a, b, slot) = (p.a as usize, p.b as usize, p.slot as usize);
                 let sab = sc(a) * sc(b);
                 if a < nxc && b < nxc {
-                    // closed form: d2 (x_{t+1} - f) = -d2 f
-                    v[slot] -= hx[a * nxc + b] * sab;
+                    // closed form: d2 (x_{t+1} - f) = -d2 f (x - a and x + -a are the same sum)
+                    v.add(slot, -(hx[a * nxc + b] * sab));
                     continue;
                 }
                 if self.closed_form
                     && let Some(d2) = closed_pair(kind, &self.models, b_in, &y[..nv], weights, a, b)
                 {
-                    v[slot] += d2 * sab;
+                    v.add(slot, d2 * sab);
                     continue;
                 }
                 if !yd_ready {
@@ -1174,17 +1294,8 @@ impl ipopt::Nlp for ElementNlp {
                 for (r, w) in weights.iter().enumerate() {
                     s += w * out[r].eps1eps2;
                 }
-                v[slot] += s;
+                v.add(slot, s);
             }
-        }
-    }
-    fn intermediate(&mut self, info: &ipopt::IterInfo) -> bool {
-        if self.convexify_on_inertia && self.convexified_at.is_none() && info.regularization > 0.0 {
-            self.convexified_at = Some(info.iter.max(0) as usize);
-        }
-        match self.on_iter.as_mut() {
-            Some(f) => f(info),
-            None => true,
         }
     }
 }
