@@ -557,15 +557,23 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     };
     summary["trajectory"] = json!(csv_path.display().to_string());
     let mut outputs: Vec<(PathBuf, String)> = vec![];
-    if let Some(r) = &res.relaxed
-        && method != "relax"
-    {
+    // the two trajectories are formatted at once (each about a millisecond at N = 1170)
+    let (relaxed_csv, traj_csv) = crate::par::join(
+        || {
+            res.relaxed
+                .as_ref()
+                .filter(|_| method != "relax")
+                .map(|r| csvio::to_csv(&ens, r))
+        },
+        || csvio::to_csv(&ens, &res.traj),
+    );
+    if let Some(text) = relaxed_csv {
         let p = a.out_dir.join(format!("{st}{part}.relaxed.csv"));
         relaxed_path = Some(p.display().to_string());
-        outputs.push((p, csvio::to_csv(&ens, r)));
+        outputs.push((p, text));
     }
     summary["relaxed_trajectory"] = json!(relaxed_path);
-    outputs.push((csv_path.clone(), csvio::to_csv(&ens, &res.traj)));
+    outputs.push((csv_path.clone(), traj_csv));
     let mut meta = summary.clone();
     meta["scenario_toml"] = json!(ens.text);
     outputs.push((

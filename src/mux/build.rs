@@ -749,7 +749,7 @@ mod tests {
     }
 
     /// The callbacks of a long horizon run in two halves (on two threads when there are two):
-    /// the same Jacobian and Hessian, bit for bit, as one part on one thread.
+    /// the same constraints, Jacobian and Hessian, bit for bit, as one part on one thread.
     #[test]
     fn callbacks_in_two_halves_give_the_bits_of_one() {
         use crate::ipopt::Nlp;
@@ -772,12 +772,13 @@ mod tests {
             let lam: Vec<f64> = (0..one.nlp.m()).map(|r| (r as f64 * 1.3).sin()).collect();
             let (nj, nh) = (one.nlp.jac_nnz(), one.nlp.hess_nnz());
             let eval = |nlp: &mut ElementNlp| {
-                let (mut j, mut h) = (vec![0.0; nj], vec![0.0; nh]);
+                let (mut j, mut h, mut g) = (vec![0.0; nj], vec![0.0; nh], vec![0.0; nlp.m()]);
                 for _ in 0..2 {
+                    nlp.g(&x, &mut g);
                     nlp.jac_values(&x, &mut j);
                     nlp.hess_values(&x, 0.7, &lam, &mut h);
                 }
-                j.iter().chain(&h).map(|v| v.to_bits()).collect::<Vec<u64>>()
+                j.iter().chain(&h).chain(&g).map(|v| v.to_bits()).collect::<Vec<u64>>()
             };
             let reference = eval(&mut one.nlp);
             for threads in [true, false] {

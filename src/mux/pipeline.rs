@@ -131,7 +131,37 @@ pub fn solve_phase(
     warm: bool,
 ) -> Result<(Trajectory, Phase, Built, ipopt::Solution), RunError> {
     let t0 = Instant::now();
-    let mut b = build(ens, form);
+    solve_built(ens, name, form, build(ens, form), start, opts, warm, t0)
+}
+
+/// The relaxation from `start`, or from the initial guess worked out while the NLP is built
+/// (on the helper thread: both take about a millisecond at N = 1170).
+fn solve_relaxation(
+    ens: &Ensemble,
+    start: Option<&Trajectory>,
+    opts: &RunOptions,
+) -> Result<(Trajectory, Phase, Built, ipopt::Solution), RunError> {
+    let t0 = Instant::now();
+    let form = Formulation::Relax;
+    let (b, guess) = crate::par::join(
+        || build(ens, &form),
+        || start.cloned().unwrap_or_else(|| initial_guess(ens, None)),
+    );
+    solve_built(ens, "relax", &form, b, &guess, opts, false, t0)
+}
+
+/// [`solve_phase`] with the NLP built (`t0`: when the phase started).
+#[allow(clippy::too_many_arguments)]
+fn solve_built(
+    ens: &Ensemble,
+    name: &str,
+    form: &Formulation,
+    mut b: Built,
+    start: &Trajectory,
+    opts: &RunOptions,
+    warm: bool,
+    t0: Instant,
+) -> Result<(Trajectory, Phase, Built, ipopt::Solution), RunError> {
     let x0 = b.nlp.to_scaled(&b.pack(ens, start));
     b.nlp.convexify_on_inertia = *form == Formulation::Relax
         && ens.solver.relax_hessian.unwrap_or_default() == crate::scenario::RelaxHessian::Auto;
@@ -464,8 +494,7 @@ pub fn pipeline(
     round: RoundOptions,
 ) -> Result<MethodResult, RunError> {
     let mut phases = vec![];
-    let guess = start.cloned().unwrap_or_else(|| initial_guess(ens, None));
-    let (relaxed, ph, _, _) = solve_phase(ens, "relax", &Formulation::Relax, &guess, opts, false)?;
+    let (relaxed, ph, _, _) = solve_relaxation(ens, start, opts)?;
     let relax_ok = ph.status.is_solved();
     let lb = relax_ok.then_some(ph.objective);
     let relax_status = ph.status;

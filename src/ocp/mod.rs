@@ -575,6 +575,13 @@ impl Sink<'_> {
         // SAFETY: slot < len; no other thread writes this slot during the call
         unsafe { *self.v.add(slot) += d };
     }
+    /// `v[slot] = d` (a slot only this half writes).
+    #[inline(always)]
+    fn set(&mut self, slot: usize, d: f64) {
+        assert!(slot < self.len);
+        // SAFETY: as in `add`
+        unsafe { *self.v.add(slot) = d };
+    }
 }
 
 /// The local structure of an element of `kind` with `size` = (variables, rows), given the
@@ -1132,15 +1139,35 @@ impl ipopt::Nlp for ElementNlp {
         }
     }
     fn g(&mut self, x: &[f64], g: &mut [f64]) {
-        let mut y = [0.0; MAXV];
-        let mut out = [0.0; MAXR];
-        for e in self.elements.iter().filter(|e| !e.objective) {
-            let nv = self.local(e, x, &mut y);
-            self.kind(e).eval(&self.models, self.h, &y[..nv], &mut out);
-            let nr = e.nrows as usize;
-            for r in 0..nr {
-                g[e.row0 + r] = out[r] * self.row_scale[e.row0 + r];
+        self.ensure_halves();
+        let (gp, len) = (g.as_mut_ptr(), g.len());
+        let this = &*self;
+        match &this.halves {
+            Some(h) => {
+                let (a, b) = this.elements.split_at(h.m);
+                let (mut s0, mut s1) = (
+                    Sink {
+                        v: gp,
+                        len,
+                        shared: None,
+                    },
+                    Sink {
+                        v: gp,
+                        len,
+                        shared: None,
+                    },
+                );
+                crate::par::join(|| this.g_in(a, x, &mut s0), || this.g_in(b, x, &mut s1));
             }
+            None => this.g_in(
+                &this.elements,
+                x,
+                &mut Sink {
+                    v: gp,
+                    len,
+                    shared: None,
+                },
+            ),
         }
     }
     fn jac_values(&mut self, x: &[f64], v: &mut [f64]) {
@@ -1217,6 +1244,19 @@ impl ElementNlp {
         }
         // (Jacobian slots are never shared: each row is one element's)
         self.halves = Some(Halves { m, shared });
+    }
+    /// The constraint rows of the elements `els` (each row is one element's).
+    fn g_in(&self, els: &[Element], x: &[f64], g: &mut Sink) {
+        let mut y = [0.0; MAXV];
+        let mut out = [0.0; MAXR];
+        for e in els.iter().filter(|e| !e.objective) {
+            let nv = self.local(e, x, &mut y);
+            self.kind(e).eval(&self.models, self.h, &y[..nv], &mut out);
+            let nr = e.nrows as usize;
+            for r in 0..nr {
+                g.set(e.row0 + r, out[r] * self.row_scale[e.row0 + r]);
+            }
+        }
     }
     /// The Hessian terms of the elements `els`.
     fn hess_in(&self, els: &[Element], x: &[f64], sigma: f64, lambda: &[f64], v: &mut Sink) {
