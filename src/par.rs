@@ -1,14 +1,17 @@
-//! Two-way fork-join on one helper thread, for the few places where a solve's work splits into
-//! two independent halves of a fraction of a millisecond each (the `ldl` factorization and
-//! solves of a horizon cut in two).
+//! Two-way fork-join on one helper thread, for the places where a solve's work splits into
+//! two independent halves of a fraction of a millisecond each: the `ldl` factorization and
+//! solves of a horizon cut in two, the constraint, Jacobian and Hessian callbacks, the initial
+//! guess beside the NLP's build, the two trajectory CSVs.
 //!
 //! A thread per call would cost more than such a half (spawning is tens of microseconds), so
 //! one helper thread lives for the whole process: [`join`] posts the second half to it, runs
 //! the first half itself, and then takes the second half back if the helper has not started it
 //! (a helper that is asleep, or has no core because the machine is busy, never delays the
 //! caller by more than the half it did not do). Between jobs the helper spins for
-//! [`SPIN`] before it sleeps, since Ipopt asks for the next factorization or solve within
-//! microseconds; then a post wakes it with one system call.
+//! [`SPIN`] before it sleeps: Ipopt's own work between two jobs is mostly shorter, and a
+//! sleeping helper costs the caller a wake-up system call (1.7% of the caller's samples in
+//! `perf` with 200 us) and starts late. Measured (50 interleaved rounds, medians): 200 us
+//! 92.4 / 22.4 ms at h = 0.1 / 0.5, 1 ms 89.8 / 22.3, 5 ms 90.1 / 24.1.
 //!
 //! The helper is started at the first [`join`] when the machine has two or more cores and
 //! `MUXOCP_THREADS` is not `1` (batch runs set it for their child processes when they run
@@ -23,7 +26,7 @@ use std::thread::Thread;
 use std::time::{Duration, Instant};
 
 /// How long the helper waits for the next job before it sleeps.
-pub const SPIN: Duration = Duration::from_micros(200);
+pub const SPIN: Duration = Duration::from_millis(1);
 
 const IDLE: u32 = 0;
 const POSTED: u32 = 1;
