@@ -517,49 +517,80 @@ impl Kkt {
         let Some(s) = self.sym.as_ref() else { return };
         let (nb, [c0, c1]) = (s.nb, s.cut);
         let w = &mut self.work;
-        gather(&s.scal, b, &mut w.x);
-        let lx = &self.lx[..];
+        w.x.resize(nb, [0.0; 2]);
+        let (lx, dinv) = (&self.lx[..], &self.dinv[..]);
         let x = &mut w.x[..];
+        let (x0, xr) = x.split_at_mut(c0);
+        let (x1, xt) = xr.split_at_mut(c1 - c0);
         if c1 > 0 {
             // forward: each group's columns update its own rows and add their products with
-            // the later rows into an accumulator of its own; the later rows subtract both
-            let (x0, xr) = x.split_at_mut(c0);
-            let (x1, xt) = xr.split_at_mut(c1 - c0);
+            // the later rows into an accumulator of its own; the later rows subtract both.
+            // A group's rows are final after its own columns: their D solve goes with them
             let nt = nb - c1;
             for a in &mut w.acc {
                 a.clear();
                 a.resize(nt, [0.0; 2]);
             }
             let [a0, a1] = &mut w.acc;
-            crate::par::join(
-                || forward(avx, s, lx, 0..c0, x0, 0, a0),
-                || forward(avx, s, lx, c0..c1, x1, c0, a1),
-            );
+            let b = &*b;
+            let part = |x: &mut [[f64; 2]], off: usize, acc: &mut [[f64; 2]]| {
+                let cols = off..off + x.len();
+                gather(&s.scal[cols.clone()], b, x);
+                forward(avx, s, lx, cols.clone(), x, off, acc);
+                for (xj, d) in x.iter_mut().zip(&dinv[cols]) {
+                    *xj = times(avx, d, *xj);
+                }
+            };
+            crate::par::join(|| part(&mut *x0, 0, &mut *a0), || part(&mut *x1, c0, &mut *a1));
+            gather(&s.scal[c1..], b, xt);
             for ((xi, p), q) in xt.iter_mut().zip(a0.iter()).zip(a1.iter()) {
                 *xi = [(xi[0] - p[0]) - q[0], (xi[1] - p[1]) - q[1]];
             }
+        } else {
+            gather(&s.scal, b, xt);
         }
-        {
-            let xt = &mut x[c1..];
-            forward(avx, s, lx, c1..nb, xt, c1, &mut []);
-            for (j, xj) in (c1..nb).zip(xt.iter_mut()) {
-                *xj = times(avx, &self.dinv[j], *xj);
-            }
-            for (j, xj) in (0..c1).zip(x[..c1].iter_mut()) {
-                *xj = times(avx, &self.dinv[j], *xj);
-            }
+        forward(avx, s, lx, c1..nb, xt, c1, &mut []);
+        for (xj, d) in xt.iter_mut().zip(&dinv[c1..]) {
+            *xj = times(avx, d, *xj);
         }
-        let (xg, xt) = x.split_at_mut(c1);
         backward(avx, s, lx, c1..nb, xt, c1, &[]);
+        scatter(&s.scal[c1..], xt, b);
         if c1 > 0 {
-            let (x0, x1) = xg.split_at_mut(c0);
+            // backward over each group's columns, then its rows back into b (each block's
+            // own rows: the two parts write disjoint entries)
             let xt = &*xt;
-            crate::par::join(
-                || backward(avx, s, lx, 0..c0, x0, 0, xt),
-                || backward(avx, s, lx, c0..c1, x1, c0, xt),
-            );
+            let out = Rows(b.as_mut_ptr(), b.len());
+            let part = |x: &mut [[f64; 2]], off: usize| {
+                let cols = off..off + x.len();
+                backward(avx, s, lx, cols.clone(), x, off, xt);
+                out.scatter(&s.scal[cols], x);
+            };
+            crate::par::join(|| part(x0, 0), || part(x1, c0));
         }
-        scatter(&s.scal, x, b);
+    }
+}
+
+/// The right-hand side of a solve, written back by the two parts at once: block j's rows
+/// `scal[j]` belong to that block alone.
+#[derive(Clone, Copy)]
+struct Rows(*mut f64, usize);
+
+// SAFETY: the parts write the rows of their own blocks only (disjoint), and the slice
+// outlives the solve
+unsafe impl Send for Rows {}
+unsafe impl Sync for Rows {}
+
+impl Rows {
+    fn scatter(self, scal: &[[u32; 2]], x: &[[f64; 2]]) {
+        for (sc, xv) in scal.iter().zip(x) {
+            for (r, v) in [(sc[0], xv[0]), (sc[1], xv[1])] {
+                if r != NONE {
+                    assert!((r as usize) < self.1);
+                    // SAFETY: in bounds; no other thread writes row r during the call
+                    unsafe { *self.0.add(r as usize) = v };
+                }
+            }
+        }
     }
 }
 
@@ -1180,12 +1211,10 @@ fn order_for_two(ap: &[usize], ai: &[usize], perm: &[usize], parent: &[u32], lnz
 
 /// The right-hand side in block order: `x[j]` = the entries of `b` at block j's one or two rows.
 #[inline(always)]
-fn gather(scal: &[[u32; 2]], b: &[f64], x: &mut Vec<[f64; 2]>) {
-    x.clear();
-    x.extend(
-        scal.iter()
-            .map(|sc| [b[sc[0] as usize], if sc[1] == NONE { 0.0 } else { b[sc[1] as usize] }]),
-    );
+fn gather(scal: &[[u32; 2]], b: &[f64], x: &mut [[f64; 2]]) {
+    for (xj, sc) in x.iter_mut().zip(scal) {
+        *xj = [b[sc[0] as usize], if sc[1] == NONE { 0.0 } else { b[sc[1] as usize] }];
+    }
 }
 
 /// The solution back in the original order (the inverse of [`gather`]).
