@@ -312,11 +312,11 @@ impl Kkt {
             Ok((p, pi, _)) => (p, pi),
             Err(_) => ((0..nb).collect(), (0..nb).collect()),
         };
-        let (mut parent, mut lnz) = etree(&ap, &ai, &perm, &pinv);
+        let (mut parent, mut lnz, cost) = etree(&ap, &ai, &perm, &pinv);
         let mut cut = [0, 0];
         if self.split
             && nb >= SPLIT_MIN_BLOCKS
-            && let Some(sp) = order_for_two(&ap, &ai, &perm, &parent, &lnz)
+            && let Some(sp) = order_for_two(&ap, &ai, &perm, &parent, &lnz, &cost)
         {
             (perm, pinv, parent, lnz, cut) = sp;
         }
@@ -956,36 +956,6 @@ unsafe fn block_t_vec_avx(l: &B, a: [f64; 2]) -> [f64; 2] {
 /// Below this many pivot blocks a factorization is not split over two threads.
 const SPLIT_MIN_BLOCKS: usize = 1000;
 
-/// Estimated cost of factoring each row of L in the order `perm` with elimination tree
-/// `parent` (in units of one block product): a fixed part per row (assembly, pivot), one per
-/// block of its pattern (its position in that column) and the column update it makes (as long
-/// as the column so far). Measured on the KKT matrices of the shipped scenarios, the fixed
-/// parts matter as much as the products: these fronts are small.
-fn row_costs(ap: &[usize], ai: &[usize], perm: &[usize], pinv: &[usize], parent: &[u32]) -> Vec<f64> {
-    let nb = perm.len();
-    let mut flag = vec![NONE; nb];
-    let mut so_far = vec![0u32; nb];
-    let mut cost = vec![0.0; nb];
-    for k in 0..nb {
-        flag[k] = k as u32;
-        let mut c = 3.0;
-        for &nbr in &ai[ap[perm[k]]..ap[perm[k] + 1]] {
-            let mut i = pinv[nbr];
-            if i >= k {
-                continue;
-            }
-            while flag[i] != k as u32 {
-                c += 1.0 + so_far[i] as f64;
-                so_far[i] += 1;
-                flag[i] = k as u32;
-                i = parent[i] as usize;
-            }
-        }
-        cost[k] = c;
-    }
-    cost
-}
-
 fn inverse(p: &[usize]) -> Vec<usize> {
     let mut q = vec![0; p.len()];
     for (k, &i) in p.iter().enumerate() {
@@ -994,17 +964,26 @@ fn inverse(p: &[usize]) -> Vec<usize> {
     q
 }
 
-/// Elimination tree (`parent[k] > k`, NONE at a root) and column counts of L for the
-/// symmetric pattern `ap`/`ai` (both triangles, no diagonal) in the order `perm` (Liu's
-/// algorithm with path marking).
-fn etree(ap: &[usize], ai: &[usize], perm: &[usize], pinv: &[usize]) -> (Vec<u32>, Vec<usize>) {
+/// Elimination tree (`parent[k] > k`, NONE at a root), column counts of L and the
+/// estimated cost of factoring each row, for the symmetric pattern `ap`/`ai` (both
+/// triangles, no diagonal) in the order `perm` (Liu's algorithm with path marking: the nodes
+/// it visits from row k are row k's pattern).
+///
+/// A row's cost, in units of one block product: a fixed part (assembly, pivot), one per block
+/// of its pattern and the column update it makes (as long as that column so far). Measured
+/// on the KKT matrices of the shipped scenarios, the fixed parts matter as much as the
+/// products (these fronts are small): with the products alone, the two halves of the paper
+/// satellites' relaxation came out 2.3 : 1 in time.
+fn etree(ap: &[usize], ai: &[usize], perm: &[usize], pinv: &[usize]) -> (Vec<u32>, Vec<usize>, Vec<f64>) {
     let nb = perm.len();
     let mut parent = vec![NONE; nb];
     let mut flag = vec![NONE; nb];
     let mut lnz = vec![0usize; nb];
+    let mut cost = vec![0.0; nb];
     for k in 0..nb {
         flag[k] = k as u32;
         let old = perm[k];
+        let mut c = 3.0;
         for &nbr in &ai[ap[old]..ap[old + 1]] {
             let mut i = pinv[nbr];
             if i >= k {
@@ -1014,13 +993,15 @@ fn etree(ap: &[usize], ai: &[usize], perm: &[usize], pinv: &[usize]) -> (Vec<u32
                 if parent[i] == NONE {
                     parent[i] = k as u32;
                 }
+                c += 1.0 + lnz[i] as f64;
                 lnz[i] += 1;
                 flag[i] = k as u32;
                 i = parent[i] as usize;
             }
         }
+        cost[k] = c;
     }
-    (parent, lnz)
+    (parent, lnz, cost)
 }
 
 /// What [`order_for_two`] returns: the order, its inverse, elimination tree, column counts
@@ -1043,13 +1024,19 @@ type Split = (Vec<usize>, Vec<usize>, Vec<u32>, Vec<usize>, [usize; 2]);
 ///   differ by more than 10%, where they should cost the same at the densities measured.
 ///
 /// Taken only when the longer of the two parts plus the rest costs at most 0.8 of the
-/// factorization in `perm` ([`row_costs`]) and the fill grows by less than half. The order
+/// factorization in `perm` (row costs of [`etree`]) and the fill grows by less than half. The order
 /// does not depend on the number of threads, so neither do the results.
-fn order_for_two(ap: &[usize], ai: &[usize], perm: &[usize], parent: &[u32], lnz: &[usize]) -> Option<Split> {
+fn order_for_two(
+    ap: &[usize],
+    ai: &[usize],
+    perm: &[usize],
+    parent: &[u32],
+    lnz: &[usize],
+    own: &[f64],
+) -> Option<Split> {
     let nb = perm.len();
     let pinv = inverse(perm);
-    let own = row_costs(ap, ai, perm, &pinv, parent);
-    let mut w = own.clone();
+    let mut w = own.to_vec();
     for k in 0..nb {
         if parent[k] != NONE {
             w[parent[k] as usize] += w[k];
@@ -1077,8 +1064,7 @@ fn order_for_two(ap: &[usize], ai: &[usize], perm: &[usize], parent: &[u32], lnz
     // the order's tree, counts and the work of its three parts
     let evaluate = |order: Vec<usize>, cut: [usize; 2]| {
         let pinv = inverse(&order);
-        let (par, cnt) = etree(ap, ai, &order, &pinv);
-        let rc = row_costs(ap, ai, &order, &pinv, &par);
+        let (par, cnt, rc) = etree(ap, ai, &order, &pinv);
         let work = |r: std::ops::Range<usize>| rc[r].iter().sum::<f64>();
         let parts = [work(0..cut[0]), work(cut[0]..cut[1]), work(cut[1]..nb)];
         let ok = cnt.iter().sum::<usize>() * 2 < fill * 3 && parts[0].max(parts[1]) + parts[2] <= 0.8 * total;
