@@ -548,6 +548,10 @@ const HALVES_MIN_ELEMENTS: usize = 1000;
 struct Halves {
     m: usize,
     shared: Vec<bool>,
+    /// the first Jacobian slot of the second half, when the first half's slots all come
+    /// before it (the builder numbers them element by element): each half then also copies
+    /// its own constant columns
+    jcut: Option<usize>,
 }
 
 /// Where a callback's terms go: straight into the output (`v[slot] += d`), or, for the
@@ -1175,6 +1179,32 @@ impl ipopt::Nlp for ElementNlp {
         // x_{t+1,r} - f_r in x_{t+1}, controls through a constant input matrix, sums):
         // evaluated once, copied afterwards; only the nonlinear columns get dual passes.
         self.ensure_halves();
+        if let (Some(c), Some(Halves { m, jcut: Some(cut), .. })) = (&self.jac_const, &self.halves) {
+            // each half copies its own constant columns, then adds its nonlinear ones
+            let (vp, len) = (v.as_mut_ptr(), v.len());
+            let (a, b) = self.elements.split_at(*m);
+            let half = |els: &[Element], r: std::ops::Range<usize>, mut sink: Sink| {
+                assert!(r.end <= sink.len && c.len() == sink.len);
+                // SAFETY: in bounds; the two ranges are disjoint and only this half writes
+                // its slots (the Halves invariant)
+                unsafe { std::ptr::copy_nonoverlapping(c.as_ptr().add(r.start), sink.v.add(r.start), r.len()) };
+                self.jac_columns_in(els, x, &mut sink, true);
+            };
+            let (s0, s1) = (
+                Sink {
+                    v: vp,
+                    len,
+                    shared: None,
+                },
+                Sink {
+                    v: vp,
+                    len,
+                    shared: None,
+                },
+            );
+            crate::par::join(|| half(a, 0..*cut, s0), || half(b, *cut..len, s1));
+            return;
+        }
         match &self.jac_const {
             Some(c) => v.copy_from_slice(c),
             None => {
@@ -1243,7 +1273,17 @@ impl ElementNlp {
             }
         }
         // (Jacobian slots are never shared: each row is one element's)
-        self.halves = Some(Halves { m, shared });
+        let slots = |els: &[Element]| {
+            els.iter()
+                .flat_map(|e| &self.jslot[e.js0 as usize..e.js0 as usize + e.nrows as usize * e.nv as usize])
+                .filter(|&&s| s != NO_SLOT)
+                .fold((usize::MAX, 0), |(lo, hi), &s| {
+                    (lo.min(s as usize), hi.max(s as usize + 1))
+                })
+        };
+        let ((_, hi0), (lo1, _)) = (slots(&self.elements[..m]), slots(&self.elements[m..]));
+        let jcut = (hi0 <= lo1 && lo1 <= self.jac_rows.len()).then_some(lo1);
+        self.halves = Some(Halves { m, shared, jcut });
     }
     /// The constraint rows of the elements `els` (each row is one element's).
     fn g_in(&self, els: &[Element], x: &[f64], g: &mut Sink) {
