@@ -28,6 +28,38 @@ use crate::cpu::has_avx;
 type B = [f64; 4];
 const NONE: u32 = u32::MAX;
 
+/// `fn $name(avx, args..)` with the body given once, compiled twice: for AVX (`$avx_name`,
+/// called when `avx`: the caller checked that the CPU has it) and portable. The body is an
+/// `#[inline(always)]` function `$body(args.., avx)`, so each form gets its own copy of the
+/// inner loops, and `avx` (named by the caller) picks the matching block products in it.
+macro_rules! avx_forms {
+    (
+        $(#[$m:meta])*
+        fn $name:ident / $avx_name:ident / $body:ident($avx:ident; $($arg:ident: $ty:ty),* $(,)?)
+        $(-> $ret:ty)? $block:block
+    ) => {
+        $(#[$m])*
+        #[inline(never)]
+        fn $name($avx: bool, $($arg: $ty),*) $(-> $ret)? {
+            #[cfg(target_arch = "x86_64")]
+            if $avx {
+                // SAFETY: the caller checked that the CPU has AVX
+                return unsafe { $avx_name($($arg),*) };
+            }
+            $body($($arg,)* false)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx")]
+        unsafe fn $avx_name($($arg: $ty),*) $(-> $ret)? {
+            $body($($arg,)* true)
+        }
+
+        #[inline(always)]
+        fn $body($($arg: $ty,)* $avx: bool) $(-> $ret)? $block
+    };
+}
+
 fn mul(a: &B, b: &B) -> B {
     [
         a[0] * b[0] + a[1] * b[2],
@@ -483,8 +515,8 @@ impl Kkt {
                 s.lp[c0],
             );
             let (a, b) = crate::par::join(
-                || rows(s, vals, np, 0..c0, p0, avx),
-                || rows(s, vals, np, c0..c1, p1, avx),
+                || rows(avx, s, vals, np, 0..c0, p0),
+                || rows(avx, s, vals, np, c0..c1, p1),
             );
             for st in [a?, b?] {
                 stats.negative += st.negative;
@@ -500,7 +532,7 @@ impl Kkt {
             scale: &mut w.scale,
             off: 0,
         };
-        let st = rows(s, vals, np, c1..nb, all, avx)?;
+        let st = rows(avx, s, vals, np, c1..nb, all)?;
         stats.negative += st.negative;
         stats.perturbed += st.perturbed;
         Ok(stats)
@@ -627,115 +659,87 @@ fn row_scales(s: &Symbolic, vals: &[f64], r: std::ops::Range<usize>, scale: &mut
     }
 }
 
-/// Factor the rows `r` of L and D (up-looking: row k from the rows of its pattern, which
-/// come before it and, for a split group, lie in the same group).
-#[inline(never)]
-fn rows(
-    s: &Symbolic,
-    vals: &[f64],
-    n_primal: usize,
-    r: std::ops::Range<usize>,
-    p: Part,
-    avx: bool,
-) -> Result<Stats, Failure> {
-    #[cfg(target_arch = "x86_64")]
-    if avx {
-        // SAFETY: the caller checked that the CPU has AVX
-        return unsafe { rows_avx(s, vals, n_primal, r, p) };
-    }
-    rows_body(s, vals, n_primal, r, p, false)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx")]
-unsafe fn rows_avx(
-    s: &Symbolic,
-    vals: &[f64],
-    n_primal: usize,
-    r: std::ops::Range<usize>,
-    p: Part,
-) -> Result<Stats, Failure> {
-    rows_body(s, vals, n_primal, r, p, true)
-}
-
-#[inline(always)]
-fn rows_body(
-    s: &Symbolic,
-    vals: &[f64],
-    n_primal: usize,
-    r: std::ops::Range<usize>,
-    p: Part,
-    avx: bool,
-) -> Result<Stats, Failure> {
-    let Part {
-        lx,
-        lx_off,
-        dinv,
-        lnz,
-        z,
-        scale,
-        off,
-    } = p;
-    // a split group's rows' scales (the later rows' entries are in already: `numeric` did
-    // them first); the counts of these columns start here
-    if r.end <= s.cut[1] {
-        row_scales(s, vals, r.clone(), scale, off);
-    }
-    lnz[r.start - off..r.end - off].fill(0);
-    let mut stats = Stats::default();
-    for k in r {
-        let row = &s.rj[s.rp[k]..s.rp[k + 1]];
-        for &j in row {
-            z[j as usize - off] = [0.0; 4];
+avx_forms! {
+    /// Factor the rows `r` of L and D (up-looking: row k from the rows of its pattern, which
+    /// come before it and, for a split group, lie in the same group).
+    fn rows / rows_avx / rows_body(
+        avx;
+        s: &Symbolic,
+        vals: &[f64],
+        n_primal: usize,
+        r: std::ops::Range<usize>,
+        p: Part,
+    ) -> Result<Stats, Failure> {
+        let Part {
+            lx,
+            lx_off,
+            dinv,
+            lnz,
+            z,
+            scale,
+            off,
+        } = p;
+        // a split group's rows' scales (the later rows' entries are in already: `numeric` did
+        // them first); the counts of these columns start here
+        if r.end <= s.cut[1] {
+            row_scales(s, vals, r.clone(), scale, off);
         }
-        let mut dk: B = [0.0; 4];
-        for a in &s.asm[s.asm_p[k]..s.asm_p[k + 1]] {
-            let v = vals[a.t as usize];
-            let j = a.j as usize;
-            if j == k {
-                dk[a.pos as usize] += v;
-                if a.sym {
-                    let p = a.pos as usize;
-                    dk[(p % 2) * 2 + p / 2] += v;
+        lnz[r.start - off..r.end - off].fill(0);
+        let mut stats = Stats::default();
+        for k in r {
+            let row = &s.rj[s.rp[k]..s.rp[k + 1]];
+            for &j in row {
+                z[j as usize - off] = [0.0; 4];
+            }
+            let mut dk: B = [0.0; 4];
+            for a in &s.asm[s.asm_p[k]..s.asm_p[k + 1]] {
+                let v = vals[a.t as usize];
+                let j = a.j as usize;
+                if j == k {
+                    dk[a.pos as usize] += v;
+                    if a.sym {
+                        let p = a.pos as usize;
+                        dk[(p % 2) * 2 + p / 2] += v;
+                    }
+                } else {
+                    z[j - off][a.pos as usize] += v;
                 }
+            }
+            for &j in row {
+                let j = j as usize;
+                let w = z[j - off];
+                let (p0, p1) = (s.lp[j], s.lp[j] + lnz[j - off]);
+                column_update(avx, z, off, &s.li[p0..p1], &lx[p0 - lx_off..p1 - lx_off], &w);
+                let lkj = transpose(&mul(&dinv[j - off], &w));
+                let u = mul(&lkj, &w);
+                for q in 0..4 {
+                    dk[q] -= u[q];
+                }
+                lx[p1 - lx_off] = lkj;
+                lnz[j - off] += 1;
+            }
+            let sk = scale[k - off];
+            let tol = 1e-12 * if sk > 0.0 { sk } else { 1.0 };
+            let (di, neg, pert) = if s.scal[k][1] == NONE {
+                let mut d = dk[0];
+                let pert = d.abs() < tol;
+                if pert {
+                    // the sign its row calls for: + for a primal row, - for a multiplier row
+                    d = if (s.scal[k][0] as usize) < n_primal { tol } else { -tol };
+                }
+                ([1.0 / d, 0.0, 0.0, 0.0], usize::from(d < 0.0), pert)
             } else {
-                z[j - off][a.pos as usize] += v;
+                invert2(&dk, tol)
+            };
+            if !di.iter().all(|x| x.is_finite()) {
+                return Err(Failure::NotFinite);
             }
+            dinv[k - off] = di;
+            stats.negative += neg;
+            stats.perturbed += usize::from(pert);
         }
-        for &j in row {
-            let j = j as usize;
-            let w = z[j - off];
-            let (p0, p1) = (s.lp[j], s.lp[j] + lnz[j - off]);
-            column_update(avx, z, off, &s.li[p0..p1], &lx[p0 - lx_off..p1 - lx_off], &w);
-            let lkj = transpose(&mul(&dinv[j - off], &w));
-            let u = mul(&lkj, &w);
-            for q in 0..4 {
-                dk[q] -= u[q];
-            }
-            lx[p1 - lx_off] = lkj;
-            lnz[j - off] += 1;
-        }
-        let sk = scale[k - off];
-        let tol = 1e-12 * if sk > 0.0 { sk } else { 1.0 };
-        let (di, neg, pert) = if s.scal[k][1] == NONE {
-            let mut d = dk[0];
-            let pert = d.abs() < tol;
-            if pert {
-                // the sign its row calls for: + for a primal row, - for a multiplier row
-                d = if (s.scal[k][0] as usize) < n_primal { tol } else { -tol };
-            }
-            ([1.0 / d, 0.0, 0.0, 0.0], usize::from(d < 0.0), pert)
-        } else {
-            invert2(&dk, tol)
-        };
-        if !di.iter().all(|x| x.is_finite()) {
-            return Err(Failure::NotFinite);
-        }
-        dinv[k - off] = di;
-        stats.negative += neg;
-        stats.perturbed += usize::from(pert);
+        Ok(stats)
     }
-    Ok(stats)
 }
 
 /// `D^-1 x` for one block.
@@ -745,149 +749,99 @@ fn times(avx: bool, d: &B, x: [f64; 2]) -> [f64; 2] {
     [d[0] * x[0] + d[1] * x[1], d[2] * x[0] + d[3] * x[1]]
 }
 
-/// Forward substitution over the columns `cols` of L: `x` holds the rows from `off` on; a
-/// column's entries in rows from `cut[1]` on go into `acc` (rows from `cut[1]`) instead when
-/// the columns are one of the two split groups.
-#[inline(never)]
-fn forward(
-    avx: bool,
-    s: &Symbolic,
-    lx: &[B],
-    cols: std::ops::Range<usize>,
-    x: &mut [[f64; 2]],
-    off: usize,
-    acc: &mut [[f64; 2]],
-) {
-    #[cfg(target_arch = "x86_64")]
-    if avx {
-        // SAFETY: the caller checked that the CPU has AVX
-        return unsafe { forward_avx(s, lx, cols, x, off, acc) };
+avx_forms! {
+    /// Forward substitution over the columns `cols` of L: `x` holds the rows from `off` on; a
+    /// column's entries in rows from `cut[1]` on go into `acc` (rows from `cut[1]`) instead
+    /// when the columns are one of the two split groups.
+    fn forward / forward_avx / forward_body(
+        avx;
+        s: &Symbolic,
+        lx: &[B],
+        cols: std::ops::Range<usize>,
+        x: &mut [[f64; 2]],
+        off: usize,
+        acc: &mut [[f64; 2]],
+    ) {
+        let c1 = s.cut[1];
+        let (xp, ap) = (x.as_mut_ptr(), acc.as_mut_ptr());
+        for j in cols {
+            let xj = x[j - off];
+            let (p0, p2) = (s.lp[j], s.lp[j + 1]);
+            let p1 = if j < c1 { s.lt[j] } else { p2 };
+            for k in p0..p1 {
+                // SAFETY: the analysis checked that column j's rows before lt[j] lie in j's part
+                // (x holds it from `off`) and those after in the later rows (acc holds them from
+                // c1); k < lp[nb] = lx.len()
+                unsafe {
+                    let xi = &mut *xp.add(*s.li.get_unchecked(k) as usize - off);
+                    let u = block_vec(avx, lx.get_unchecked(k), xj);
+                    *xi = [xi[0] - u[0], xi[1] - u[1]];
+                }
+            }
+            for k in p1..p2 {
+                // SAFETY: as above
+                unsafe {
+                    let ai = &mut *ap.add(*s.li.get_unchecked(k) as usize - c1);
+                    let u = block_vec(avx, lx.get_unchecked(k), xj);
+                    *ai = [ai[0] + u[0], ai[1] + u[1]];
+                }
+            }
+        }
     }
-    forward_body(s, lx, cols, x, off, acc, false)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx")]
-unsafe fn forward_avx(
-    s: &Symbolic,
-    lx: &[B],
-    cols: std::ops::Range<usize>,
-    x: &mut [[f64; 2]],
-    off: usize,
-    acc: &mut [[f64; 2]],
-) {
-    forward_body(s, lx, cols, x, off, acc, true)
+avx_forms! {
+    /// Backward substitution over the columns `cols` of L^T (last first): `x` holds the rows
+    /// from `off` on, `xt` the rows from `cut[1]` on (already solved) for a split group's
+    /// columns.
+    fn backward / backward_avx / backward_body(
+        avx;
+        s: &Symbolic,
+        lx: &[B],
+        cols: std::ops::Range<usize>,
+        x: &mut [[f64; 2]],
+        off: usize,
+        xt: &[[f64; 2]],
+    ) {
+        let c1 = s.cut[1];
+        for j in cols.rev() {
+            let mut xj = x[j - off];
+            let (p0, p2) = (s.lp[j], s.lp[j + 1]);
+            let p1 = if j < c1 { s.lt[j] } else { p2 };
+            // SAFETY (both): as in `forward_body`, the analysis' check of the rows' parts
+            xj = unsafe { minus_lt_times(avx, xj, s, lx, p0..p1, x, off) };
+            xj = unsafe { minus_lt_times(avx, xj, s, lx, p1..p2, xt, c1) };
+            x[j - off] = xj;
+        }
+    }
 }
 
+/// `xj - sum_k L_k^T src[li[k] - base]` over the entries `ks` of one column of L, in order.
+///
+/// # Safety
+/// Every entry's row `li[k]` lies in `[base, base + src.len())`, and `ks` in `lx`.
 #[inline(always)]
-fn forward_body(
-    s: &Symbolic,
-    lx: &[B],
-    cols: std::ops::Range<usize>,
-    x: &mut [[f64; 2]],
-    off: usize,
-    acc: &mut [[f64; 2]],
+unsafe fn minus_lt_times(
     avx: bool,
-) {
-    let c1 = s.cut[1];
-    let (xp, ap) = (x.as_mut_ptr(), acc.as_mut_ptr());
-    for j in cols {
-        let xj = x[j - off];
-        let (p0, p2) = (s.lp[j], s.lp[j + 1]);
-        let p1 = if j < c1 { s.lt[j] } else { p2 };
-        for k in p0..p1 {
-            // SAFETY: the analysis checked that column j's rows before lt[j] lie in j's part
-            // (x holds it from `off`) and those after in the later rows (acc holds them from
-            // c1); k < lp[nb] = lx.len()
-            unsafe {
-                let xi = &mut *xp.add(*s.li.get_unchecked(k) as usize - off);
-                let u = block_vec(avx, lx.get_unchecked(k), xj);
-                *xi = [xi[0] - u[0], xi[1] - u[1]];
-            }
-        }
-        for k in p1..p2 {
-            // SAFETY: as above
-            unsafe {
-                let ai = &mut *ap.add(*s.li.get_unchecked(k) as usize - c1);
-                let u = block_vec(avx, lx.get_unchecked(k), xj);
-                *ai = [ai[0] + u[0], ai[1] + u[1]];
-            }
-        }
-    }
-}
-
-/// Backward substitution over the columns `cols` of L^T (last first): `x` holds the rows from
-/// `off` on, `xt` the rows from `cut[1]` on (already solved) for a split group's columns.
-#[inline(never)]
-fn backward(
-    avx: bool,
+    mut xj: [f64; 2],
     s: &Symbolic,
     lx: &[B],
-    cols: std::ops::Range<usize>,
-    x: &mut [[f64; 2]],
-    off: usize,
-    xt: &[[f64; 2]],
-) {
-    #[cfg(target_arch = "x86_64")]
-    if avx {
-        // SAFETY: the caller checked that the CPU has AVX
-        return unsafe { backward_avx(s, lx, cols, x, off, xt) };
+    ks: std::ops::Range<usize>,
+    src: &[[f64; 2]],
+    base: usize,
+) -> [f64; 2] {
+    for k in ks {
+        // SAFETY: the caller's contract
+        let u = unsafe {
+            block_t_vec(
+                avx,
+                lx.get_unchecked(k),
+                *src.get_unchecked(*s.li.get_unchecked(k) as usize - base),
+            )
+        };
+        xj = [xj[0] - u[0], xj[1] - u[1]];
     }
-    backward_body(s, lx, cols, x, off, xt, false)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx")]
-unsafe fn backward_avx(
-    s: &Symbolic,
-    lx: &[B],
-    cols: std::ops::Range<usize>,
-    x: &mut [[f64; 2]],
-    off: usize,
-    xt: &[[f64; 2]],
-) {
-    backward_body(s, lx, cols, x, off, xt, true)
-}
-
-#[inline(always)]
-fn backward_body(
-    s: &Symbolic,
-    lx: &[B],
-    cols: std::ops::Range<usize>,
-    x: &mut [[f64; 2]],
-    off: usize,
-    xt: &[[f64; 2]],
-    avx: bool,
-) {
-    let c1 = s.cut[1];
-    for j in cols.rev() {
-        let mut xj = x[j - off];
-        let (p0, p2) = (s.lp[j], s.lp[j + 1]);
-        let p1 = if j < c1 { s.lt[j] } else { p2 };
-        for k in p0..p1 {
-            // SAFETY: as in `forward_body` (the analysis' check of the rows' parts)
-            unsafe {
-                let u = block_t_vec(
-                    avx,
-                    lx.get_unchecked(k),
-                    *x.get_unchecked(*s.li.get_unchecked(k) as usize - off),
-                );
-                xj = [xj[0] - u[0], xj[1] - u[1]];
-            }
-        }
-        for k in p1..p2 {
-            // SAFETY: as above
-            unsafe {
-                let u = block_t_vec(
-                    avx,
-                    lx.get_unchecked(k),
-                    *xt.get_unchecked(*s.li.get_unchecked(k) as usize - c1),
-                );
-                xj = [xj[0] - u[0], xj[1] - u[1]];
-            }
-        }
-        x[j - off] = xj;
-    }
+    xj
 }
 
 /// `[l0 a0 + l1 a1, l2 a0 + l3 a1]`: the forward solve's block product (with AVX one product
