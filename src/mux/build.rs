@@ -786,7 +786,8 @@ mod tests {
                 let mut two = build(&ens, &form);
                 let bits = eval(&mut two.nlp);
                 crate::par::enable(true);
-                assert!(two.nlp.elements.len() >= 1000, "too few elements to split");
+                assert!(two.nlp.halves_at().is_some(), "{form:?}: the callbacks were not split");
+                assert!(one.nlp.halves_at().is_none());
                 assert!(
                     bits == reference,
                     "{form:?}: halves (threads {threads}) differ from one part"

@@ -542,7 +542,8 @@ pub struct ElementNlp {
 const HALVES_MIN_ELEMENTS: usize = 1000;
 
 /// The elements cut in two at `m` for the callbacks: the halves write disjoint Jacobian
-/// slots (every row belongs to one element); Hessian slots of both halves (`shared`) get the
+/// slots and constraint rows (every row belongs to one element; checked when the halves are
+/// worked out, else the callbacks keep one part); Hessian slots of both halves (`shared`) get the
 /// second half's terms after the first half's, in its order, so the sums are those of one
 /// thread, bit for bit.
 struct Halves {
@@ -1254,6 +1255,10 @@ impl ipopt::Nlp for ElementNlp {
 }
 
 impl ElementNlp {
+    /// Where the callbacks cut the elements in two, once worked out (None: one part).
+    pub fn halves_at(&self) -> Option<usize> {
+        self.halves.as_ref().map(|h| h.m)
+    }
     /// Work out [`Halves`] once (the pattern is fixed from the first evaluation on).
     fn ensure_halves(&mut self) {
         if self.halves.is_some() || !self.split_callbacks || self.elements.len() < HALVES_MIN_ELEMENTS {
@@ -1272,7 +1277,23 @@ impl ElementNlp {
                 shared[p.slot as usize] = first[p.slot as usize];
             }
         }
-        // (Jacobian slots are never shared: each row is one element's)
+        // Jacobian slots and constraint rows are never shared (each row is one element's):
+        // checked, since the halves write them unsynchronized
+        // owner of each constraint row (first) and Jacobian slot (after them)
+        let nr = self.gl.len();
+        let mut owner = vec![u8::MAX; nr + self.jac_rows.len()];
+        for (half, els) in [&self.elements[..m], &self.elements[m..]].into_iter().enumerate() {
+            for e in els.iter().filter(|e| !e.objective) {
+                let js = &self.jslot[e.js0 as usize..e.js0 as usize + e.nrows as usize * e.nv as usize];
+                let rows = e.row0..e.row0 + e.nrows as usize;
+                for i in rows.chain(js.iter().filter(|&&s| s != NO_SLOT).map(|&s| nr + s as usize)) {
+                    if owner[i] != u8::MAX && owner[i] != half as u8 {
+                        return;
+                    }
+                    owner[i] = half as u8;
+                }
+            }
+        }
         let slots = |els: &[Element]| {
             els.iter()
                 .flat_map(|e| &self.jslot[e.js0 as usize..e.js0 as usize + e.nrows as usize * e.nv as usize])
