@@ -12,7 +12,10 @@
 //!    matching that prefers the largest |J_ij|), and the pair becomes one 2x2 block; a 2x2 pivot
 //!    `[a b; b c]` with `b = J_ij != 0` is nonsingular whatever `a` and `c` are;
 //! 2. the blocks (pairs and remaining singletons) are ordered by approximate minimum degree on the
-//!    compressed graph (the `amd` crate);
+//!    compressed graph (the `amd` crate), and from `SPLIT_MIN_BLOCKS` on the order is cut in
+//!    two parts with no entry of L between them plus the separator after both
+//!    (`order_for_two`): the two parts' rows are factored, and their columns solved, on two
+//!    threads (`crate::par`), with the same sums whichever thread runs which part;
 //! 3. an up-looking block LDL^T (block sizes 1 and 2, elimination tree and row patterns as in
 //!    Davis' LDL) factors the matrix; a pivot block whose eigenvalue falls below a relative
 //!    tolerance is moved to that tolerance with the sign its rows call for (a primal row
