@@ -4,13 +4,16 @@
 //! per end of a timed task: about 5,900 system calls in one h = 0.5 satellite solve), for
 //! timing statistics mux-ocp never prints, and it has no option to turn that off. When Ipopt is
 //! linked statically, the linker sends its calls here (`-Wl,--wrap=getrusage`, see build.rs):
-//! `RUSAGE_SELF` is read from the kernel when at least a millisecond of wall-clock time
-//! (a vDSO read, no system call) has passed since the last read, and the last reading is
-//! returned otherwise. `max_cpu_time` (mux-ocp's `--time-limit`) is thus checked against a CPU
-//! time at most 1 ms old. Any other `who` goes to the kernel every time.
+//! Ipopt's `RUSAGE_SELF` is answered with the calling thread's CPU time (`RUSAGE_THREAD`),
+//! read from the kernel when at least a millisecond of wall-clock time (a vDSO read, no system
+//! call) has passed since that thread's last read, and the last reading returned otherwise.
+//! `max_cpu_time` (mux-ocp's `--time-limit`) is thus checked against the CPU time of the thread
+//! that runs Ipopt, at most 1 ms old: the helper thread (`crate::par`), which spins between its
+//! jobs, does not count, so a limit means the same with one thread or two. Any other `who`
+//! goes to the kernel every time.
 
+use std::cell::Cell;
 use std::os::raw::c_int;
-use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 unsafe extern "C" {
@@ -19,7 +22,10 @@ unsafe extern "C" {
 
 const REFRESH: Duration = Duration::from_millis(1);
 
-static LAST: Mutex<Option<(Instant, libc::rusage)>> = Mutex::new(None);
+thread_local! {
+    /// this thread's last reading
+    static LAST: Cell<Option<(Instant, libc::rusage)>> = const { Cell::new(None) };
+}
 
 /// The wrapped `getrusage` (see the module text).
 ///
@@ -32,8 +38,7 @@ pub unsafe extern "C" fn __wrap_getrusage(who: c_int, usage: *mut libc::rusage) 
         return unsafe { __real_getrusage(who, usage) };
     }
     let now = Instant::now();
-    let mut last = LAST.lock().unwrap_or_else(|e| e.into_inner());
-    if let Some((t, ru)) = *last
+    if let Some((t, ru)) = LAST.get()
         && now.duration_since(t) < REFRESH
     {
         // SAFETY: `usage` is valid for writes (caller's contract)
@@ -41,10 +46,10 @@ pub unsafe extern "C" fn __wrap_getrusage(who: c_int, usage: *mut libc::rusage) 
         return 0;
     }
     // SAFETY: as above
-    let rc = unsafe { __real_getrusage(who, usage) };
+    let rc = unsafe { __real_getrusage(libc::RUSAGE_THREAD, usage) };
     if rc == 0 {
         // SAFETY: the kernel filled `*usage`
-        *last = Some((now, unsafe { usage.read() }));
+        LAST.set(Some((now, unsafe { usage.read() })));
     }
     rc
 }
@@ -83,5 +88,26 @@ mod tests {
         // SAFETY: as above
         assert_eq!(unsafe { __wrap_getrusage(libc::RUSAGE_CHILDREN, &mut ru) }, 0);
         assert_eq!(unsafe { __wrap_getrusage(12345, &mut ru) }, -1);
+    }
+
+    /// The clock is the calling thread's: another thread's work (the helper's) does not count.
+    #[test]
+    fn another_threads_work_does_not_count() {
+        let t0 = user_seconds();
+        std::thread::spawn(|| {
+            let start = Instant::now();
+            let mut x = 1.0f64;
+            while start.elapsed() < Duration::from_millis(60) {
+                x = std::hint::black_box(x * 1.000_000_1 + 1e-9);
+            }
+        })
+        .join()
+        .unwrap();
+        std::thread::sleep(2 * REFRESH);
+        let t1 = user_seconds();
+        assert!(
+            t1 - t0 < 0.03,
+            "user time {t0} -> {t1} while another thread worked 60 ms"
+        );
     }
 }
