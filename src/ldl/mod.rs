@@ -193,7 +193,8 @@ impl Kkt {
             return Err(Failure::NotFinite);
         }
         if self.sym.is_none() {
-            self.sym = Some(self.analyse(vals));
+            let (sym, (lx, dinv)) = self.analyse(vals);
+            (self.sym, self.lx, self.dinv) = (Some(sym), lx, dinv);
             // the assembly lists hold all the numeric phase needs from the pattern
             self.rows = Vec::new();
             self.cols = Vec::new();
@@ -283,7 +284,7 @@ impl Kkt {
     }
 
     #[inline(never)]
-    fn analyse(&self, vals: &[f64]) -> Symbolic {
+    fn analyse(&self, vals: &[f64]) -> (Symbolic, (Vec<B>, Vec<B>)) {
         let (n, np) = (self.n, self.n_primal);
         let mate = self.pairs(vals);
         // blocks in their original numbering: primal c (with its mate), then unmatched rows
@@ -360,113 +361,123 @@ impl Kkt {
         for k in 0..nb {
             lp[k + 1] = lp[k] + lnz[k];
         }
-        // assembly lists grouped by the later block of each entry
-        let newb = |s: u32| pinv[bid[s as usize] as usize];
-        let mut asm_p = vec![0usize; nb + 1];
-        for (&r, &c) in self.rows.iter().zip(&self.cols) {
-            asm_p[newb(r).max(newb(c)) + 1] += 1;
-        }
-        for k in 0..nb {
-            asm_p[k + 1] += asm_p[k];
-        }
-        let mut at = asm_p.clone();
-        let mut asm = vec![
-            Entry {
-                j: 0,
-                pos: 0,
-                sym: false,
-                t: 0
-            };
-            self.rows.len()
-        ];
-        for (t, (&r, &c)) in self.rows.iter().zip(&self.cols).enumerate() {
-            let (br, bc) = (newb(r), newb(c));
-            let (lr, lc) = (local[r as usize], local[c as usize]);
-            // (row of the earlier block J) x (column of the later block K)
-            let (k, j, pos, sym) = if br == bc {
-                (br, br, lr * 2 + lc, lr != lc)
-            } else if br < bc {
-                (bc, br, lr * 2 + lc, false)
-            } else {
-                (br, bc, lc * 2 + lr, false)
-            };
-            asm[at[k]] = Entry {
-                j: j as u32,
-                pos,
-                sym,
-                t: t as u32,
-            };
-            at[k] += 1;
-        }
-        // row patterns: the reach of row k's entries in the elimination tree (Davis' LDL
-        // computes it during every numeric factorization; the pattern is fixed, so once here)
+        // the rest of the analysis, while the helper allocates the factor's arrays and touches
+        // their pages (their first use would otherwise fault them in on this thread: the first
+        // relaxation factorization at h = 0.1 took 1.9-4.4 ms, later ones 0.55 ms)
         let nl = lp[nb];
-        let mut rp = vec![0usize; nb + 1];
-        let mut rj: Vec<u32> = Vec::with_capacity(nl);
-        let mut li = vec![0u32; nl];
-        let mut cnt = vec![0usize; nb];
-        let mut path: Vec<u32> = Vec::new();
-        let mut row: Vec<u32> = Vec::new();
-        flag.iter_mut().for_each(|f| *f = NONE);
-        for k in 0..nb {
-            let ku = k as u32;
-            flag[k] = ku;
-            row.clear();
-            for a in &asm[asm_p[k]..asm_p[k + 1]] {
-                let mut i = a.j as usize;
-                path.clear();
-                while flag[i] != ku {
-                    path.push(i as u32);
-                    flag[i] = ku;
-                    i = parent[i] as usize;
+        let (sym, arrays) = crate::par::join(
+            || {
+                // assembly lists grouped by the later block of each entry
+                let newb = |s: u32| pinv[bid[s as usize] as usize];
+                let mut asm_p = vec![0usize; nb + 1];
+                for (&r, &c) in self.rows.iter().zip(&self.cols) {
+                    asm_p[newb(r).max(newb(c)) + 1] += 1;
                 }
-                // a later path goes before the earlier ones, each path leaf first
-                row.extend(path.iter().rev());
-            }
-            for &j in row.iter().rev() {
-                li[lp[j as usize] + cnt[j as usize]] = ku;
-                cnt[j as usize] += 1;
-                rj.push(j);
-            }
-            rp[k + 1] = rj.len();
-        }
-        debug_assert!(rj.len() == nl && (0..nb).all(|j| cnt[j] == lp[j + 1] - lp[j]));
-        let scal: Vec<[u32; 2]> = perm.iter().map(|&b| scal0[b]).collect();
-        let lt: Vec<usize> = (0..cut[1])
-            .map(|j| {
-                lp[j]
-                    + li[lp[j]..lp[j + 1]]
-                        .iter()
-                        .take_while(|&&i| (i as usize) < cut[1])
-                        .count()
-            })
-            .collect();
-        // what the solves' unchecked indexing stands on: every row of L is a block, and a
-        // split column's rows before lt[j] lie in its own part, those after in the later rows
-        // (no entry links the two parts)
-        assert!(
-            li.iter().all(|&i| (i as usize) < nb),
-            "ldl: a row of L outside the matrix"
+                for k in 0..nb {
+                    asm_p[k + 1] += asm_p[k];
+                }
+                let mut at = asm_p.clone();
+                let mut asm = vec![
+                    Entry {
+                        j: 0,
+                        pos: 0,
+                        sym: false,
+                        t: 0
+                    };
+                    self.rows.len()
+                ];
+                for (t, (&r, &c)) in self.rows.iter().zip(&self.cols).enumerate() {
+                    let (br, bc) = (newb(r), newb(c));
+                    let (lr, lc) = (local[r as usize], local[c as usize]);
+                    // (row of the earlier block J) x (column of the later block K)
+                    let (k, j, pos, sym) = if br == bc {
+                        (br, br, lr * 2 + lc, lr != lc)
+                    } else if br < bc {
+                        (bc, br, lr * 2 + lc, false)
+                    } else {
+                        (br, bc, lc * 2 + lr, false)
+                    };
+                    asm[at[k]] = Entry {
+                        j: j as u32,
+                        pos,
+                        sym,
+                        t: t as u32,
+                    };
+                    at[k] += 1;
+                }
+                // row patterns: the reach of row k's entries in the elimination tree (Davis' LDL
+                // computes it during every numeric factorization; the pattern is fixed, so once here)
+                let nl = lp[nb];
+                let mut rp = vec![0usize; nb + 1];
+                let mut rj: Vec<u32> = Vec::with_capacity(nl);
+                let mut li = vec![0u32; nl];
+                let mut cnt = vec![0usize; nb];
+                let mut path: Vec<u32> = Vec::new();
+                let mut row: Vec<u32> = Vec::new();
+                flag.iter_mut().for_each(|f| *f = NONE);
+                for k in 0..nb {
+                    let ku = k as u32;
+                    flag[k] = ku;
+                    row.clear();
+                    for a in &asm[asm_p[k]..asm_p[k + 1]] {
+                        let mut i = a.j as usize;
+                        path.clear();
+                        while flag[i] != ku {
+                            path.push(i as u32);
+                            flag[i] = ku;
+                            i = parent[i] as usize;
+                        }
+                        // a later path goes before the earlier ones, each path leaf first
+                        row.extend(path.iter().rev());
+                    }
+                    for &j in row.iter().rev() {
+                        li[lp[j as usize] + cnt[j as usize]] = ku;
+                        cnt[j as usize] += 1;
+                        rj.push(j);
+                    }
+                    rp[k + 1] = rj.len();
+                }
+                debug_assert!(rj.len() == nl && (0..nb).all(|j| cnt[j] == lp[j + 1] - lp[j]));
+                let scal: Vec<[u32; 2]> = perm.iter().map(|&b| scal0[b]).collect();
+                let lt: Vec<usize> = (0..cut[1])
+                    .map(|j| {
+                        lp[j]
+                            + li[lp[j]..lp[j + 1]]
+                                .iter()
+                                .take_while(|&&i| (i as usize) < cut[1])
+                                .count()
+                    })
+                    .collect();
+                // what the solves' unchecked indexing stands on: every row of L is a block, and a
+                // split column's rows before lt[j] lie in its own part, those after in the later rows
+                // (no entry links the two parts)
+                assert!(
+                    li.iter().all(|&i| (i as usize) < nb),
+                    "ldl: a row of L outside the matrix"
+                );
+                for j in 0..cut[1] {
+                    let own = if j < cut[0] { 0..cut[0] } else { cut[0]..cut[1] };
+                    assert!(
+                        li[lp[j]..lt[j]].iter().all(|&i| own.contains(&(i as usize))),
+                        "ldl: the two parts of the order are linked"
+                    );
+                }
+                Symbolic {
+                    nb,
+                    scal,
+                    lp,
+                    li,
+                    rp,
+                    rj,
+                    asm_p,
+                    asm,
+                    cut,
+                    lt,
+                }
+            },
+            || (touched(nl), touched(nb)),
         );
-        for j in 0..cut[1] {
-            let own = if j < cut[0] { 0..cut[0] } else { cut[0]..cut[1] };
-            assert!(
-                li[lp[j]..lt[j]].iter().all(|&i| own.contains(&(i as usize))),
-                "ldl: the two parts of the order are linked"
-            );
-        }
-        Symbolic {
-            nb,
-            scal,
-            lp,
-            li,
-            rp,
-            rj,
-            asm_p,
-            asm,
-            cut,
-            lt,
-        }
+        (sym, arrays)
     }
 
     /// The numeric factorization, with the AVX forms of the inner loops when `avx` (the CPU
@@ -913,6 +924,19 @@ unsafe fn block_t_vec_avx(l: &B, a: [f64; 2]) -> [f64; 2] {
 /// Below this many pivot blocks a factorization is not split over two threads.
 const SPLIT_MIN_BLOCKS: usize = 1000;
 
+/// `n` zero blocks, every page of them written (so that the kernel maps them now, on this
+/// thread, not at their first use).
+fn touched(n: usize) -> Vec<B> {
+    let mut v = vec![[0.0; 4]; n];
+    // a fresh allocation may be pages the kernel has not mapped yet: one write per page
+    for k in (0..n).step_by(4096 / std::mem::size_of::<B>()) {
+        // SAFETY: k < n; a volatile write so that it is not dropped as a store of what calloc
+        // already returned
+        unsafe { std::ptr::write_volatile(v.as_mut_ptr().add(k), [0.0; 4]) };
+    }
+    v
+}
+
 fn inverse(p: &[usize]) -> Vec<usize> {
     let mut q = vec![0; p.len()];
     for (k, &i) in p.iter().enumerate() {
@@ -1353,8 +1377,8 @@ mod tests {
             let (ri, ci, v, np, a) = kkt(12, seed);
             let mut p = Kkt::new(a.nrows(), np, ri.clone(), ci.clone()).unwrap();
             let mut q = Kkt::new(a.nrows(), np, ri, ci).unwrap();
-            p.sym = Some(p.analyse(&v));
-            q.sym = Some(q.analyse(&v));
+            p.sym = Some(p.analyse(&v).0);
+            q.sym = Some(q.analyse(&v).0);
             let sp = p.numeric(&v, false).unwrap();
             let sq = q.numeric(&v, true).unwrap();
             assert_eq!(sp, sq);
@@ -1478,7 +1502,7 @@ mod tests {
                 }
                 crate::par::enable(threads);
                 let mut k = Kkt::new(n, np, ri.clone(), ci.clone()).unwrap();
-                k.sym = Some(k.analyse(&v));
+                k.sym = Some(k.analyse(&v).0);
                 k.numeric(&v, avx).unwrap();
                 let mut y = rhs.clone();
                 k.solve_with(&mut y, avx);
