@@ -13,9 +13,10 @@
 //!    `[a b; b c]` with `b = J_ij != 0` is nonsingular whatever `a` and `c` are;
 //! 2. the blocks (pairs and remaining singletons) are ordered by approximate minimum degree on the
 //!    compressed graph (the `amd` crate), and from `SPLIT_MIN_BLOCKS` on the order is cut in
-//!    two parts with no entry of L between them plus the separator after both
-//!    (`order_for_two`): the two parts' rows are factored, and their columns solved, on two
-//!    threads (`crate::par`), with the same sums whichever thread runs which part;
+//!    two parts with no entry of L between them plus the separator after both (a level-set
+//!    dissection, else `order_for_two` on the minimum degree order): the two parts' rows are
+//!    factored, and their columns solved, on two threads (`crate::par`), with the same sums
+//!    whichever thread runs which part;
 //! 3. an up-looking block LDL^T (block sizes 1 and 2, elimination tree and row patterns as in
 //!    Davis' LDL) factors the matrix; a pivot block whose eigenvalue falls below a relative
 //!    tolerance is moved to that tolerance with the sign its rows call for (a primal row
@@ -106,6 +107,10 @@ struct Symbolic {
     cut: [usize; 2],
     /// for each column j below `cut[1]`: where its entries in rows from `cut[1]` on begin
     lt: Vec<usize>,
+    /// the cut came from the level-set dissection (else from `order_for_two`, or none; read
+    /// by the tests)
+    #[allow(dead_code)]
+    by_level_sets: bool,
 }
 
 /// Counts of one factorization.
@@ -133,6 +138,9 @@ pub struct Kkt {
     dinv: Vec<B>,
     /// whether the analysis may cut the order in two (always, except in tests that compare)
     split: bool,
+    /// the level-set dissection: tried and taken on its merits (None, always outside tests),
+    /// never (`Some(false)`), or taken whenever it exists (`Some(true)`)
+    level_sets: Option<bool>,
     /// workspaces kept between calls (Ipopt factors and solves the same pattern many times)
     work: Work,
 }
@@ -172,6 +180,7 @@ impl Kkt {
             cols,
             sym: None,
             split: true,
+            level_sets: None,
             lx: Vec::new(),
             dinv: Vec::new(),
             work: Work::default(),
@@ -344,13 +353,45 @@ impl Kkt {
             }
             ap[b + 1] = ai.len();
         }
-        let (mut perm, mut pinv) = match amd::order(nb, &ap, &ai, &amd::Control::default()) {
-            Ok((p, pi, _)) => (p, pi),
-            Err(_) => ((0..nb).collect(), (0..nb).collect()),
-        };
-        let (mut parent, mut lnz, cost) = etree(&ap, &ai, &perm, &pinv);
+        // the minimum degree order of the whole graph and, at the same time on the helper, a
+        // nested dissection by level sets; the latter is taken when it keeps the fill (within
+        // 10%) and its longer part plus separator cost at most 0.6 of the whole order's
+        // factorization, else the whole order is cut by `order_for_two`. On the relaxations
+        // (chains in time) the level sets win and the cut's second minimum degree order is saved:
+        // relaxation analysis at h = 0.1 6.7-9.2 -> 6.1-7.3 ms (six alternating runs)
+        let try_nd = self.split && self.level_sets != Some(false) && nb >= SPLIT_MIN_BLOCKS;
+        let ((mut perm, mut pinv, mut parent, mut lnz, cost), nd) = crate::par::join(
+            || {
+                let (perm, pinv) = match amd::order(nb, &ap, &ai, &amd::Control::default()) {
+                    Ok((p, pi, _)) => (p, pi),
+                    Err(_) => ((0..nb).collect(), (0..nb).collect()),
+                };
+                let (parent, lnz, cost) = etree(&ap, &ai, &perm, &pinv);
+                (perm, pinv, parent, lnz, cost)
+            },
+            || {
+                let (order, cut) = if try_nd {
+                    level_set_order(&ap, &ai)?
+                } else {
+                    return None;
+                };
+                let pinv = inverse(&order);
+                let (parent, lnz, cost) = etree(&ap, &ai, &order, &pinv);
+                Some((order, pinv, parent, lnz, cost, cut))
+            },
+        );
         let mut cut = [0, 0];
-        if self.split
+        let seq: f64 = cost.iter().sum();
+        let fill: usize = lnz.iter().sum();
+        let nd = nd.filter(|(_, _, _, l, c, k)| {
+            let part = |r: std::ops::Range<usize>| c[r].iter().sum::<f64>();
+            let par = part(0..k[0]).max(part(k[0]..k[1])) + part(k[1]..nb);
+            self.level_sets == Some(true) || (l.iter().sum::<usize>() * 10 <= fill * 11 && par <= 0.6 * seq)
+        });
+        let by_level_sets = nd.is_some();
+        if let Some((o, pi, par, l, _, k)) = nd {
+            (perm, pinv, parent, lnz, cut) = (o, pi, par, l, k);
+        } else if self.split
             && nb >= SPLIT_MIN_BLOCKS
             && let Some(sp) = order_for_two(&ap, &ai, &perm, &parent, &lnz, &cost)
         {
@@ -472,6 +513,7 @@ impl Kkt {
                     asm_p,
                     asm,
                     cut,
+                    by_level_sets,
                     lt,
                 }
             },
@@ -1119,42 +1161,9 @@ fn order_for_two(
         let mut order: Vec<usize> = (0..nb).filter(|&k| inside[k]).map(|k| perm[k]).collect();
         let c0 = order.len();
         // the rest by minimum degree on its own graph plus the separator as a clique
-        let nr = (0..nb).filter(|&k| !inside[k] && !sep[k]).count();
-        let rest: Vec<usize> = (0..nb)
-            .filter(|&k| !inside[k] && !sep[k])
-            .chain((0..nb).filter(|&k| sep[k]))
-            .map(|k| perm[k])
-            .collect();
-        let mut local = vec![NONE; nb];
-        for (i, &b) in rest.iter().enumerate() {
-            local[b] = i as u32;
-        }
-        let mut sp = vec![0usize; rest.len() + 1];
-        let mut si: Vec<usize> = Vec::new();
-        for (i, &b) in rest.iter().enumerate() {
-            let from = si.len();
-            si.extend(
-                ai[ap[b]..ap[b + 1]]
-                    .iter()
-                    .filter(|&&x| local[x] != NONE)
-                    .map(|&x| local[x] as usize),
-            );
-            if i >= nr {
-                si.extend((nr..rest.len()).filter(|&j| j != i));
-                si[from..].sort_unstable();
-                let mut keep = from;
-                for q in from..si.len() {
-                    if q == from || si[q] != si[q - 1] {
-                        si[keep] = si[q];
-                        keep += 1;
-                    }
-                }
-                si.truncate(keep);
-            }
-            sp[i + 1] = si.len();
-        }
-        let sub = amd::order(rest.len(), &sp, &si, &amd::Control::default()).ok()?.0;
-        order.extend(sub.iter().filter(|&&i| i < nr).map(|&i| rest[i]));
+        let rest: Vec<usize> = (0..nb).filter(|&k| !inside[k] && !sep[k]).map(|k| perm[k]).collect();
+        let seps: Vec<usize> = (0..nb).filter(|&k| sep[k]).map(|k| perm[k]).collect();
+        order.extend(amd_with_clique(ap, ai, &rest, &seps)?);
         let c1 = order.len();
         order.extend((0..nb).filter(|&k| sep[k]).map(|k| perm[k]));
         (c0 > 0 && c1 > c0).then_some((order, [c0, c1], w[s]))
@@ -1174,6 +1183,135 @@ fn order_for_two(
         Some((sp, p2, true)) if !ok || score(&p2) < score(&parts) => Some(sp),
         _ => ok.then_some(first),
     }
+}
+
+/// An order of the blocks `part` by minimum degree on their graph plus the separator `sep` as
+/// a clique (so that it leaves the separator's neighbours for last: eliminated early they would
+/// tie the separator to the whole front after them); the separator is left out of the order.
+fn amd_with_clique(ap: &[usize], ai: &[usize], part: &[usize], sep: &[usize]) -> Option<Vec<usize>> {
+    let nb = ap.len() - 1;
+    let (nr, n) = (part.len(), part.len() + sep.len());
+    let mut local = vec![NONE; nb];
+    for (i, &b) in part.iter().chain(sep).enumerate() {
+        local[b] = i as u32;
+    }
+    let mut sp = vec![0usize; n + 1];
+    let mut si: Vec<usize> = Vec::new();
+    for (i, &b) in part.iter().chain(sep).enumerate() {
+        let from = si.len();
+        si.extend(
+            ai[ap[b]..ap[b + 1]]
+                .iter()
+                .filter(|&&x| local[x] != NONE)
+                .map(|&x| local[x] as usize),
+        );
+        if i >= nr {
+            si.extend((nr..n).filter(|&j| j != i));
+            si[from..].sort_unstable();
+            let mut keep = from;
+            for q in from..si.len() {
+                if q == from || si[q] != si[q - 1] {
+                    si[keep] = si[q];
+                    keep += 1;
+                }
+            }
+            si.truncate(keep);
+        }
+        sp[i + 1] = si.len();
+    }
+    let sub = amd::order(n, &sp, &si, &amd::Control::default()).ok()?.0;
+    Some(sub.into_iter().filter(|&i| i < nr).map(|i| part[i]).collect())
+}
+
+/// Nested dissection by level sets: breadth-first levels from a pseudo-peripheral block of the
+/// largest connected component (on these graphs, time runs along the levels), the middle level
+/// as the separator, each side by [`amd_with_clique`]; the blocks outside that component (blocks
+/// with no off-diagonal entry, say) join the smaller side. None when the largest component has
+/// less than 90% of the blocks (decoupled plants: `order_for_two` packs their subtrees) or the
+/// levels are too few.
+fn level_set_order(ap: &[usize], ai: &[usize]) -> Option<(Vec<usize>, [usize; 2])> {
+    let nb = ap.len() - 1;
+    let mut level = vec![NONE; nb];
+    let mut queue: Vec<usize> = Vec::with_capacity(nb);
+    // levels from `start` over its component; returns the component's blocks (in `queue`)
+    let bfs = |start: usize, level: &mut Vec<u32>, queue: &mut Vec<usize>| {
+        queue.clear();
+        queue.push(start);
+        level[start] = 0;
+        let mut head = 0;
+        while head < queue.len() {
+            let v = queue[head];
+            head += 1;
+            for &x in &ai[ap[v]..ap[v + 1]] {
+                if level[x] == NONE {
+                    level[x] = level[v] + 1;
+                    queue.push(x);
+                }
+            }
+        }
+    };
+    // the largest component (each block's first visit labels it)
+    let (mut best, mut best_len) = (0, 0);
+    for v in 0..nb {
+        if level[v] == NONE {
+            bfs(v, &mut level, &mut queue);
+            if queue.len() > best_len {
+                (best, best_len) = (v, queue.len());
+            }
+        }
+    }
+    if best_len * 10 < nb * 9 {
+        return None;
+    }
+    // its farthest block from `best`, then levels from there
+    level.iter_mut().for_each(|l| *l = NONE);
+    bfs(best, &mut level, &mut queue);
+    let far = *queue.last()?;
+    level.iter_mut().for_each(|l| *l = NONE);
+    bfs(far, &mut level, &mut queue);
+    let depth = level[*queue.last()?] as usize;
+    if depth < 8 {
+        return None;
+    }
+    let mut count = vec![0usize; depth + 1];
+    for &v in queue.iter() {
+        count[level[v] as usize] += 1;
+    }
+    // the level at half the component
+    let mut acc = 0;
+    let mid = (0..=depth).find(|&l| {
+        acc += count[l];
+        2 * acc >= best_len
+    })?;
+    let side = |keep: &dyn Fn(u32) -> bool| {
+        (0..nb)
+            .filter(|&b| level[b] != NONE && keep(level[b]))
+            .collect::<Vec<usize>>()
+    };
+    let (mut a, sep, mut b) = (
+        side(&|l| (l as usize) < mid),
+        side(&|l| l as usize == mid),
+        side(&|l| l as usize > mid),
+    );
+    let others = (0..nb).filter(|&v| level[v] == NONE);
+    if a.len() <= b.len() {
+        a.extend(others);
+    } else {
+        b.extend(others);
+    }
+    if a.is_empty() || b.is_empty() {
+        return None;
+    }
+    let (oa, ob) = crate::par::join(
+        || amd_with_clique(ap, ai, &a, &sep),
+        || amd_with_clique(ap, ai, &b, &sep),
+    );
+    let mut order = oa?;
+    let c0 = order.len();
+    order.extend(ob?);
+    let c1 = order.len();
+    order.extend(sep);
+    Some((order, [c0, c1]))
 }
 
 /// The right-hand side in block order: `x[j]` = the entries of `b` at block j's one or two rows.
@@ -1447,21 +1585,32 @@ mod tests {
     /// runs which half, with and without AVX.
     #[test]
     fn a_horizon_cut_in_two_factors_and_solves_like_one_part() {
+        let chain = || {
+            let (ri, ci, v, np, a) = kkt(700, 17);
+            (ri, ci, v, np, a.nrows())
+        };
+        // (the chain by level sets, the chain by the spine cut, two chains by their subtrees; on
+        // this chain the level sets lose to the spine, 4195 against 3496 blocks, so they are
+        // forced)
         let cases = [
-            {
-                let (ri, ci, v, np, a) = kkt(700, 17);
-                (ri, ci, v, np, a.nrows())
-            },
-            two_chains(400, 29),
+            (chain(), Some(true)),
+            (chain(), Some(false)),
+            (two_chains(400, 29), None),
         ];
-        for (case, (ri, ci, v, np, n)) in cases.into_iter().enumerate() {
+        for (case, ((ri, ci, v, np, n), level_sets)) in cases.into_iter().enumerate() {
             let mut one = Kkt::new(n, np, ri.clone(), ci.clone()).unwrap();
             one.split = false;
             let s1 = one.factor(&v).unwrap();
             let mut two = Kkt::new(n, np, ri.clone(), ci.clone()).unwrap();
+            two.level_sets = level_sets;
             let s2 = two.factor(&v).unwrap();
             let cut = two.sym.as_ref().unwrap().cut;
             assert!(cut[0] > 0 && cut[1] > cut[0], "case {case}: no cut ({cut:?})");
+            assert_eq!(
+                two.sym.as_ref().unwrap().by_level_sets,
+                case == 0,
+                "case {case}: which cut"
+            );
             assert_eq!(s1.negative, s2.negative, "case {case}");
             // each block's scale (its largest entry, which sets its pivot tolerance) is the
             // same in both orders
@@ -1502,6 +1651,7 @@ mod tests {
                 }
                 crate::par::enable(threads);
                 let mut k = Kkt::new(n, np, ri.clone(), ci.clone()).unwrap();
+                k.level_sets = level_sets;
                 k.sym = Some(k.analyse(&v).0);
                 k.numeric(&v, avx).unwrap();
                 let mut y = rhs.clone();
