@@ -134,20 +134,22 @@ pub fn solve_phase(
     solve_built(ens, name, form, build(ens, form), start, opts, warm, t0)
 }
 
-/// The relaxation from `start`, or from the initial guess worked out while the NLP is built
+/// [`solve_phase`] from `start`, or from the initial guess, worked out while the NLP is built
 /// (on the helper thread: both take about a millisecond at N = 1170).
-fn solve_relaxation(
+fn solve_from(
     ens: &Ensemble,
+    name: &str,
+    form: &Formulation,
     start: Option<&Trajectory>,
     opts: &RunOptions,
+    warm: bool,
 ) -> Result<(Trajectory, Phase, Built, ipopt::Solution), RunError> {
     let t0 = Instant::now();
-    let form = Formulation::Relax;
     let (b, guess) = crate::par::join(
-        || build(ens, &form),
+        || build(ens, form),
         || start.cloned().unwrap_or_else(|| initial_guess(ens, None)),
     );
-    solve_built(ens, "relax", &form, b, &guess, opts, false, t0)
+    solve_built(ens, name, form, b, &guess, opts, warm, t0)
 }
 
 /// [`solve_phase`] with the NLP built (`t0`: when the phase started).
@@ -324,8 +326,7 @@ pub struct RoundOptions {
 
 /// The paper's z-state NLP from `start` (or the boundary-condition guess).
 pub fn zstate(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Result<MethodResult, RunError> {
-    let guess = start.cloned().unwrap_or_else(|| initial_guess(ens, None));
-    let (traj, ph, _, _) = solve_phase(ens, "zstate", &Formulation::ZState, &guess, opts, start.is_some())?;
+    let (traj, ph, _, _) = solve_from(ens, "zstate", &Formulation::ZState, start, opts, start.is_some())?;
     Ok(MethodResult {
         traj,
         status: ph.status,
@@ -380,8 +381,7 @@ pub fn mpcc(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Re
 
 /// The relaxation alone.
 pub fn relax(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Result<MethodResult, RunError> {
-    let guess = start.cloned().unwrap_or_else(|| initial_guess(ens, None));
-    let (traj, ph, _, _) = solve_phase(ens, "relax", &Formulation::Relax, &guess, opts, false)?;
+    let (traj, ph, _, _) = solve_from(ens, "relax", &Formulation::Relax, start, opts, false)?;
     let lb = ph.status.is_solved().then_some(ph.objective);
     Ok(MethodResult {
         traj: traj.clone(),
@@ -494,7 +494,7 @@ pub fn pipeline(
     round: RoundOptions,
 ) -> Result<MethodResult, RunError> {
     let mut phases = vec![];
-    let (relaxed, ph, _, _) = solve_relaxation(ens, start, opts)?;
+    let (relaxed, ph, _, _) = solve_from(ens, "relax", &Formulation::Relax, start, opts, false)?;
     let relax_ok = ph.status.is_solved();
     let lb = relax_ok.then_some(ph.objective);
     let relax_status = ph.status;
