@@ -187,12 +187,7 @@ where
 
 static ENABLED: AtomicBool = AtomicBool::new(true);
 
-/// Whether [`join`] may run its halves on two threads (the helper exists and is enabled).
-pub fn available() -> bool {
-    ENABLED.load(Ordering::Relaxed) && helper().is_some()
-}
-
-/// Let [`join`] use the helper (the default) or not: a benchmark compares both in one process.
+/// Let [`join`] use the helper (the default) or not: tests compare both in one process.
 pub fn enable(on: bool) {
     ENABLED.store(on, Ordering::Relaxed);
 }

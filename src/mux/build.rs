@@ -748,6 +748,18 @@ mod tests {
         }
     }
 
+    /// [`point`] with every variable moved off the boundary-condition guess (pi, v nonzero),
+    /// and generic multipliers.
+    fn moved_point(ens: &Ensemble, b: &Built) -> (Vec<f64>, Vec<f64>) {
+        use crate::ipopt::Nlp;
+        let x = point(ens, b)
+            .iter()
+            .enumerate()
+            .map(|(k, v)| v + 0.05 * (k as f64 * 0.7).cos())
+            .collect();
+        (x, (0..b.nlp.m()).map(|r| (r as f64 * 1.3).sin()).collect())
+    }
+
     /// The callbacks of a long horizon run in two halves (on two threads when there are two):
     /// the same constraints, Jacobian and Hessian, bit for bit, as one part on one thread.
     #[test]
@@ -764,12 +776,7 @@ mod tests {
         for form in [Formulation::Relax, Formulation::Schedule(mask)] {
             let mut one = build(&ens, &form);
             one.nlp.split_callbacks = false;
-            let x: Vec<f64> = point(&ens, &one)
-                .iter()
-                .enumerate()
-                .map(|(k, v)| v + 0.05 * (k as f64 * 0.7).cos())
-                .collect();
-            let lam: Vec<f64> = (0..one.nlp.m()).map(|r| (r as f64 * 1.3).sin()).collect();
+            let (x, lam) = moved_point(&ens, &one);
             let (nj, nh) = (one.nlp.jac_nnz(), one.nlp.hess_nnz());
             let eval = |nlp: &mut ElementNlp| {
                 let (mut j, mut h, mut g) = (vec![0.0; nj], vec![0.0; nh], vec![0.0; nlp.m()]);
@@ -811,13 +818,7 @@ mod tests {
                 let mut hand = build(&ens, &form);
                 let mut dual = build(&ens, &form);
                 dual.nlp.closed_form = false;
-                // every variable moved off the boundary-condition guess (pi, v nonzero)
-                let x: Vec<f64> = point(&ens, &hand)
-                    .iter()
-                    .enumerate()
-                    .map(|(k, v)| v + 0.05 * (k as f64 * 0.7).cos())
-                    .collect();
-                let lam: Vec<f64> = (0..hand.nlp.m()).map(|r| (r as f64 * 1.3).sin()).collect();
+                let (x, lam) = moved_point(&ens, &hand);
                 let nj = hand.nlp.jac_nnz();
                 let nh = hand.nlp.hess_nnz();
                 let (mut j1, mut j2, mut h1, mut h2) = (vec![0.0; nj], vec![0.0; nj], vec![0.0; nh], vec![0.0; nh]);

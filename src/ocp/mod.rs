@@ -533,6 +533,8 @@ pub struct ElementNlp {
     /// How the Jacobian and Hessian callbacks split the elements over two threads (worked out
     /// at the first evaluation).
     halves: Option<Halves>,
+    /// [`ElementNlp::ensure_halves`] has looked (it runs once per NLP, found halves or not)
+    halves_tried: bool,
     /// Let the callbacks split the elements (the default; tests compare with one part).
     pub split_callbacks: bool,
 }
@@ -880,6 +882,7 @@ impl Builder {
             convexified_at: None,
             input_b,
             halves: None,
+            halves_tried: false,
             split_callbacks: true,
         }
     }
@@ -1261,9 +1264,10 @@ impl ElementNlp {
     }
     /// Work out [`Halves`] once (the pattern is fixed from the first evaluation on).
     fn ensure_halves(&mut self) {
-        if self.halves.is_some() || !self.split_callbacks || self.elements.len() < HALVES_MIN_ELEMENTS {
+        if self.halves_tried || !self.split_callbacks || self.elements.len() < HALVES_MIN_ELEMENTS {
             return;
         }
+        self.halves_tried = true;
         let m = self.elements.len() / 2;
         let mut first = vec![false; self.hess_rows.len()];
         for e in &self.elements[..m] {
