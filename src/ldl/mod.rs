@@ -393,7 +393,7 @@ impl Kkt {
             (perm, pinv, parent, lnz, cut) = (o, pi, par, l, k);
         } else if self.split
             && nb >= SPLIT_MIN_BLOCKS
-            && let Some(sp) = order_for_two(&ap, &ai, &perm, &parent, &lnz, &cost)
+            && let Some(sp) = order_for_two(&ap, &ai, &perm, &pinv, &parent, &lnz, &cost)
         {
             (perm, pinv, parent, lnz, cut) = sp;
         }
@@ -1053,12 +1053,12 @@ fn order_for_two(
     ap: &[usize],
     ai: &[usize],
     perm: &[usize],
+    pinv: &[usize],
     parent: &[u32],
     lnz: &[usize],
     own: &[f64],
 ) -> Option<Split> {
     let nb = perm.len();
-    let pinv = inverse(perm);
     let mut w = own.to_vec();
     for k in 0..nb {
         if parent[k] != NONE {
