@@ -13,17 +13,18 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     write_atomic_all(&[(path, bytes)]).map_err(|(_, e)| e)
 }
 
-/// [`write_atomic`] for several files at once: every temporary file is written first, then all
-/// are flushed to the disk together (one thread each: the file system commits them in one
-/// journal transaction, where one after the other each fsync waited for its own; a solve's three
-/// outputs 1.4 -> 0.6 ms), then, once all are on the disk, all are renamed into place (also
-/// in parallel). A failure before the renames changes nothing; a failed rename comes back with
-/// its path, the other files then hold either their earlier or their new contents, each whole.
-/// No temporary file is left.
+/// [`write_atomic`] for several files at once: every temporary file is written and its
+/// writeback started at once (`sync_file_range`), then each is flushed to the disk (`fsync`:
+/// the data of all is on its way, so the first commit carries them together and the later ones
+/// find little left), then, once all are on the disk, all are renamed into place, one after the
+/// other. Measured on this machine's ext4 (three files of 80, 50 and 4 kB, 10 rounds each, a C
+/// probe): fsync one after the other 0.5-1.0 ms, one thread each 0.45-0.7 ms, writeback
+/// started first 0.32-0.48 ms; renames over earlier files one after the other 0.30-0.46 ms, one
+/// thread each 0.46-1.0 ms (the threads cost more than the overlap gains). A failure before
+/// the renames changes nothing; a failed rename comes back with its path, the files before it
+/// in the list then hold their new contents, the others their earlier ones. No temporary file
+/// is left.
 pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::io::Error)> {
-    if files.is_empty() {
-        return Ok(());
-    }
     let tmps: Vec<PathBuf> = files
         .iter()
         .map(|(path, _)| {
@@ -38,8 +39,8 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::i
             dir.join(format!(".{name}.tmp-{}", std::process::id()))
         })
         .collect();
-    let clean = || {
-        for t in &tmps {
+    let clean = |from: usize| {
+        for t in &tmps[from..] {
             let _ = std::fs::remove_file(t);
         }
     };
@@ -47,55 +48,43 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::i
     for ((path, bytes), tmp) in files.iter().zip(&tmps) {
         let res = std::fs::File::create(tmp).and_then(|mut f| f.write_all(bytes).map(|_| f));
         match res {
-            Ok(f) => handles.push(f),
+            Ok(f) => {
+                start_writeback(&f);
+                handles.push(f);
+            }
             Err(e) => {
-                clean();
+                clean(0);
                 return Err((path.to_path_buf(), e));
             }
         }
     }
-    let synced = in_parallel(&handles, |f| f.sync_all());
+    for (k, f) in handles.iter().enumerate() {
+        if let Err(e) = f.sync_all() {
+            clean(0);
+            return Err((files[k].0.to_path_buf(), e));
+        }
+    }
     drop(handles);
-    // the renames in parallel too: renaming over an earlier result frees that file's blocks
-    // inside the call (0.2-0.4 ms for a CSV), and the frees overlap
-    let pairs: Vec<(&Path, &PathBuf)> = files.iter().map(|(p, _)| *p).zip(&tmps).collect();
-    synced
-        .and_then(|_| in_parallel(&pairs, |(path, tmp)| std::fs::rename(tmp, path)))
-        .map_err(|(k, e)| {
-            // every temporary file left (after a failed rename the others are gone already)
-            clean();
-            (files[k].0.to_path_buf(), e)
-        })
+    for (k, ((path, _), tmp)) in files.iter().zip(&tmps).enumerate() {
+        if let Err(e) = std::fs::rename(tmp, path) {
+            clean(k);
+            return Err((path.to_path_buf(), e));
+        }
+    }
+    Ok(())
 }
 
-/// `step` on every item, the first on this thread and each other one on a thread of its own;
-/// every step runs, and the first failure (by item index; a panicking step is one) comes back
-/// with its index.
-fn in_parallel<T: Sync>(
-    items: &[T],
-    step: impl Fn(&T) -> std::io::Result<()> + Sync,
-) -> Result<(), (usize, std::io::Error)> {
-    let Some((first, rest)) = items.split_first() else {
-        return Ok(());
-    };
-    let results: Vec<std::io::Result<()>> = std::thread::scope(|s| {
-        let threads: Vec<_> = rest.iter().map(|it| s.spawn(|| step(it))).collect();
-        let mine = step(first);
-        std::iter::once(mine)
-            .chain(threads.into_iter().map(|t| {
-                t.join()
-                    .unwrap_or_else(|_| Err(std::io::Error::other("output thread panicked")))
-            }))
-            .collect()
-    });
-    match results
-        .into_iter()
-        .enumerate()
-        .find_map(|(k, r)| r.err().map(|e| (k, e)))
+/// Ask the kernel to start writing `f`'s data now, without waiting (a hint: where the call is
+/// not supported, the later fsync does all the work).
+fn start_writeback(f: &std::fs::File) {
+    #[cfg(target_os = "linux")]
     {
-        Some(f) => Err(f),
-        None => Ok(()),
+        use std::os::fd::AsRawFd;
+        // SAFETY: a valid open descriptor; the call only schedules I/O.
+        unsafe { libc::sync_file_range(f.as_raw_fd(), 0, 0, libc::SYNC_FILE_RANGE_WRITE) };
     }
+    #[cfg(not(target_os = "linux"))]
+    let _ = f;
 }
 
 #[cfg(test)]
