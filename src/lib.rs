@@ -15,6 +15,7 @@
 
 pub mod cli;
 pub mod cpu;
+pub mod heap;
 pub mod ipopt;
 pub mod ldl;
 pub mod lie;
