@@ -101,6 +101,9 @@ fn static_link_args(lib: &pkg_config::Library) -> Option<(Vec<String>, Option<La
     let mut args = vec![
         // Ipopt's CPU clock reads (src/ipopt/clock.rs)
         "-Wl,--wrap=getrusage".to_string(),
+        // Ipopt's broadcasting vector copy and axpy (src/ipopt/blas.rs)
+        "-Wl,--wrap=_ZN5Ipopt11IpBlasDcopyEiPKdiPdi".to_string(),
+        "-Wl,--wrap=_ZN5Ipopt11IpBlasDaxpyEidPKdiPdi".to_string(),
         ipopt_a.display().to_string(),
         stdcxx_a.display().to_string(),
     ];

@@ -417,6 +417,139 @@ pub unsafe extern "C" fn dnrm2_(n: *const c_int, x: *const f64, incx: *const c_i
     scl * sumsq.sqrt()
 }
 
+/// Ipopt's own wrappers `IpBlasDcopy` and `IpBlasDaxpy` (in `IpBlas.o`) do not call the BLAS
+/// for an increment of x that is not positive: they loop themselves, one element at a time,
+/// over y += alpha x_0 (or y = x_0). That is how a vector holding one value for all its
+/// elements is expanded or added (`DenseVector::set_values_from_scalar`, `AddTwoVectors` with
+/// a homogeneous vector): 1.4% of the instructions of a paper-satellite solve at h = 0.1.
+/// When Ipopt is linked statically the linker sends its calls here (`-Wl,--wrap=...`, build.rs);
+/// x increment 0 with y contiguous is done here in 256-bit registers with the same one
+/// multiply and one add per element (alpha x_0 is the same product every time), everything
+/// else goes to Ipopt's own routine.
+#[cfg(ipopt_static)]
+mod ipopt_wrappers {
+    use super::*;
+
+    unsafe extern "C" {
+        fn __real__ZN5Ipopt11IpBlasDcopyEiPKdiPdi(n: c_int, x: *const f64, incx: c_int, y: *mut f64, incy: c_int);
+        fn __real__ZN5Ipopt11IpBlasDaxpyEidPKdiPdi(
+            n: c_int,
+            alpha: f64,
+            x: *const f64,
+            incx: c_int,
+            y: *mut f64,
+            incy: c_int,
+        );
+    }
+
+    /// `Ipopt::IpBlasDcopy(size, x, incX, y, incY)`.
+    ///
+    /// # Safety
+    /// Ipopt's contract: x holds one value (increment 0) or `1 + (n - 1) incX`, y `n` writable
+    /// values at increment incY.
+    #[unsafe(no_mangle)]
+    pub unsafe extern "C" fn __wrap__ZN5Ipopt11IpBlasDcopyEiPKdiPdi(
+        n: c_int,
+        x: *const f64,
+        incx: c_int,
+        y: *mut f64,
+        incy: c_int,
+    ) {
+        if incx == 0 && incy == 1 && n > 0 {
+            // SAFETY: y holds n writable values, x one
+            unsafe { std::slice::from_raw_parts_mut(y, n as usize).fill(x.read()) };
+            return;
+        }
+        // SAFETY: the caller's arguments, passed on unchanged
+        unsafe { __real__ZN5Ipopt11IpBlasDcopyEiPKdiPdi(n, x, incx, y, incy) }
+    }
+
+    /// `Ipopt::IpBlasDaxpy(size, alpha, x, incX, y, incY)`.
+    ///
+    /// # Safety
+    /// As [`__wrap__ZN5Ipopt11IpBlasDcopyEiPKdiPdi`], y readable too.
+    #[unsafe(no_mangle)]
+    pub unsafe extern "C" fn __wrap__ZN5Ipopt11IpBlasDaxpyEidPKdiPdi(
+        n: c_int,
+        alpha: f64,
+        x: *const f64,
+        incx: c_int,
+        y: *mut f64,
+        incy: c_int,
+    ) {
+        if incx == 0 && incy == 1 && n > 0 {
+            // SAFETY: y holds n values, x one
+            let (y, p) = unsafe { (std::slice::from_raw_parts_mut(y, n as usize), x.read() * alpha) };
+            #[cfg(target_arch = "x86_64")]
+            if has_avx() {
+                // SAFETY: the CPU has AVX
+                unsafe { add_all_avx(p, y) };
+                return;
+            }
+            y.iter_mut().for_each(|v| *v += p);
+            return;
+        }
+        // SAFETY: the caller's arguments, passed on unchanged
+        unsafe { __real__ZN5Ipopt11IpBlasDaxpyEidPKdiPdi(n, alpha, x, incx, y, incy) }
+    }
+
+    /// y_i <- p + y_i, four at a time.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    unsafe fn add_all_avx(p: f64, y: &mut [f64]) {
+        use std::arch::x86_64::*;
+        let pv = _mm256_set1_pd(p);
+        let mut c = y.chunks_exact_mut(4);
+        for q in &mut c {
+            // SAFETY: four values at q
+            unsafe { _mm256_storeu_pd(q.as_mut_ptr(), _mm256_add_pd(pv, _mm256_loadu_pd(q.as_ptr()))) };
+        }
+        for v in c.into_remainder() {
+            *v += p;
+        }
+    }
+
+    #[cfg(test)]
+    #[test]
+    fn the_wrappers_give_ipopts_own_results_bit_for_bit() {
+        let x: Vec<f64> = (0..80)
+            .map(|k| ((k * 37 % 11) as f64 - 5.0) * 0.3712 + 1e-9 * k as f64)
+            .collect();
+        let y0: Vec<f64> = (0..130).map(|k| (k as f64 * 0.77).sin() * 1e3).collect();
+        let same = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits());
+        for n in [0, 1, 3, 4, 5, 17, 33] {
+            for incx in [0, 1, 2, -1] {
+                for incy in [1, 2, 3] {
+                    for alpha in [0.0, 1.0, -0.3, 7.5e-9, f64::INFINITY] {
+                        let (mut p, mut q) = (y0.clone(), y0.clone());
+                        // SAFETY: x holds 80 values (1 + 32 * 2 = 65 at most; x_0 alone for
+                        // incx <= 0), y 130 (1 + 32 * 3 = 97 at most)
+                        let xp = x.as_ptr();
+                        unsafe {
+                            __wrap__ZN5Ipopt11IpBlasDaxpyEidPKdiPdi(n, alpha, xp, incx, p.as_mut_ptr(), incy);
+                            __real__ZN5Ipopt11IpBlasDaxpyEidPKdiPdi(n, alpha, xp, incx, q.as_mut_ptr(), incy);
+                        }
+                        assert!(same(&p, &q), "daxpy n {n} incx {incx} incy {incy} alpha {alpha}");
+                    }
+                    let (mut p, mut q) = (y0.clone(), y0.clone());
+                    // SAFETY: as above
+                    unsafe {
+                        __wrap__ZN5Ipopt11IpBlasDcopyEiPKdiPdi(n, x.as_ptr(), incx, p.as_mut_ptr(), incy);
+                        __real__ZN5Ipopt11IpBlasDcopyEiPKdiPdi(n, x.as_ptr(), incx, q.as_mut_ptr(), incy);
+                    }
+                    assert!(same(&p, &q), "dcopy n {n} incx {incx} incy {incy}");
+                }
+            }
+        }
+    }
+
+    /// Both wrappers, for [`super::keep`].
+    pub fn keep() -> usize {
+        __wrap__ZN5Ipopt11IpBlasDcopyEiPKdiPdi as *const () as usize
+            ^ __wrap__ZN5Ipopt11IpBlasDaxpyEidPKdiPdi as *const () as usize
+    }
+}
+
 /// Keeps these definitions in every link that includes the Ipopt binding (an unreferenced
 /// object of an rlib would be left out, and Ipopt would bind the system BLAS).
 pub fn keep() -> usize {
@@ -427,6 +560,13 @@ pub fn keep() -> usize {
         ^ dcopy_ as *const () as usize
         ^ dscal_ as *const () as usize
         ^ daxpy_ as *const () as usize
+        ^ {
+            #[cfg(ipopt_static)]
+            let w = ipopt_wrappers::keep();
+            #[cfg(not(ipopt_static))]
+            let w = 0;
+            w
+        }
 }
 
 #[cfg(test)]
