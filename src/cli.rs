@@ -452,8 +452,8 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             let mask = st.schedule();
             let start = warm.clone().unwrap_or_else(|| initial_guess(&ens, Some(&mask)));
             let mut phases = vec![];
-            pipeline::schedule(&ens, mask, &start, &opts, false, None, &mut phases).map(|(traj, status, adj, _)| {
-                MethodResult {
+            pipeline::schedule(&ens, mask, &start, &opts, false, None, &mut phases, None).map(
+                |(traj, status, adj, _)| MethodResult {
                     traj,
                     status,
                     phases,
@@ -461,8 +461,8 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
                     relaxed: None,
                     adjoints: adj,
                     improved_steps: 0,
-                }
-            })
+                },
+            )
         }
         _ => pipeline::pipeline(&ens, warm.as_ref(), &opts, RoundOptions { cia }),
     };

@@ -17,6 +17,10 @@
 //! `MUXOCP_THREADS` is not `1` (batch runs set it for their child processes when they run
 //! several at once). Only one caller at a time uses it; another thread that calls [`join`]
 //! meanwhile runs both halves itself. Which thread runs a half never changes its result.
+//!
+//! [`spawn`] hands the helper a job to run while the caller goes on (the fixed-schedule NLP,
+//! built while Ipopt sets up the relaxation); [`Pending::wait`] takes it back if the helper has
+//! not started it. Joins while it runs do both halves on their caller.
 
 use std::cell::UnsafeCell;
 use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
@@ -38,6 +42,9 @@ const DONE: u32 = 3;
 struct JobRef {
     data: *const (),
     call: unsafe fn(*const ()),
+    /// a [`spawn`]ed job: the helper itself frees the helper when it is done (no caller waits
+    /// in [`join`] to do it)
+    detached: bool,
 }
 
 struct Helper {
@@ -108,12 +115,23 @@ fn work(h: &'static Helper) -> ! {
         {
             // SAFETY: the caller wrote the job before POSTED and waits for DONE before its stack
             // frame (which the job points into) goes away
-            unsafe {
-                if let Some(j) = *h.job.get() {
-                    (j.call)(j.data);
+            let detached = unsafe {
+                match *h.job.get() {
+                    Some(j) => {
+                        (j.call)(j.data);
+                        j.detached
+                    }
+                    None => false,
                 }
+            };
+            if detached {
+                // SAFETY: nobody else touches `job` while we hold the state RUNNING
+                unsafe { *h.job.get() = None };
+                h.state.store(IDLE, Ordering::Release);
+                h.busy.store(false, Ordering::Release);
+            } else {
+                h.state.store(DONE, Ordering::Release);
             }
-            h.state.store(DONE, Ordering::Release);
         }
     }
 }
@@ -148,6 +166,7 @@ where
         JobRef {
             data: job as *mut Job<F, R> as *const (),
             call: call::<F, R>,
+            detached: false,
         }
     }
     let mut job = Job { f: Some(b), r: None };
@@ -185,6 +204,103 @@ where
     }
 }
 
+/// A job [`spawn`] handed to the helper thread, or its result when it ran at once.
+pub struct Pending<T: Send + 'static>(PendingState<T>);
+
+enum PendingState<T: Send + 'static> {
+    Ready(std::thread::Result<T>),
+    Posted(&'static Helper, std::sync::Arc<Background<T>>),
+}
+
+/// A spawned job and its result, shared by the helper and the [`Pending`] handle.
+struct Background<T> {
+    f: UnsafeCell<Option<Box<dyn FnOnce() -> T + Send>>>,
+    r: UnsafeCell<Option<std::thread::Result<T>>>,
+    done: AtomicBool,
+}
+
+// SAFETY: `f` and `r` are touched by one thread at a time: the helper between taking the job
+// (POSTED -> RUNNING) and setting `done` (release), the handle before posting, after taking it
+// back (POSTED -> IDLE) or after seeing `done` (acquire).
+unsafe impl<T: Send> Sync for Background<T> {}
+
+/// Run `f` on the helper thread while the caller goes on; [`Pending::wait`] returns its result.
+/// For work the caller needs later and that fits in a stretch where the helper has nothing to
+/// do. While it runs the helper is taken: [`join`]s meanwhile run both halves on their caller.
+/// Without a free helper (one core, `MUXOCP_THREADS=1`, in use) `f` runs here, now.
+pub fn spawn<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> Pending<T> {
+    let Some(h) = helper().filter(|_| ENABLED.load(Ordering::Relaxed)).filter(|h| {
+        h.busy
+            .compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed)
+            .is_ok()
+    }) else {
+        return Pending(PendingState::Ready(catch_unwind(AssertUnwindSafe(f))));
+    };
+    let job = std::sync::Arc::new(Background {
+        f: UnsafeCell::new(Some(Box::new(f) as Box<dyn FnOnce() -> T + Send>)),
+        r: UnsafeCell::new(None),
+        done: AtomicBool::new(false),
+    });
+    unsafe fn call<T>(p: *const ()) {
+        // SAFETY: `p` came from `Arc::into_raw` in `spawn` (the helper's reference, given back
+        // here); the helper alone touches `f` and `r` until `done`
+        let job = unsafe { std::sync::Arc::from_raw(p as *const Background<T>) };
+        if let Some(f) = unsafe { (*job.f.get()).take() } {
+            let r = catch_unwind(AssertUnwindSafe(f));
+            unsafe { *job.r.get() = Some(r) };
+        }
+        job.done.store(true, Ordering::Release);
+    }
+    let jr = JobRef {
+        data: std::sync::Arc::into_raw(job.clone()) as *const (),
+        call: call::<T>,
+        detached: true,
+    };
+    // SAFETY: state is IDLE and we hold `busy`: the helper does not read `job` now
+    unsafe { *h.job.get() = Some(jr) };
+    h.state.store(POSTED, Ordering::Release);
+    h.thread.unpark();
+    Pending(PendingState::Posted(h, job))
+}
+
+impl<T: Send + 'static> Pending<T> {
+    /// The job's result: taken back and run here if the helper has not started it, else
+    /// waited for. A panic in the job is resumed here.
+    pub fn wait(self) -> T {
+        let r = match self.0 {
+            PendingState::Ready(r) => r,
+            PendingState::Posted(h, job) => {
+                if h.state
+                    .compare_exchange(POSTED, IDLE, Ordering::AcqRel, Ordering::Acquire)
+                    .is_ok()
+                {
+                    // the helper never started it: run it here (the helper's reference to the
+                    // job is given back through the same call), then free the helper
+                    // SAFETY: the helper can no longer take the job; we hold `busy` for it
+                    unsafe {
+                        if let Some(j) = (*h.job.get()).take() {
+                            (j.call)(j.data);
+                        }
+                    }
+                    h.busy.store(false, Ordering::Release);
+                } else {
+                    let mut spins = 0u32;
+                    while !job.done.load(Ordering::Acquire) {
+                        std::hint::spin_loop();
+                        spins += 1;
+                        if spins > 1 << 12 {
+                            std::thread::yield_now();
+                        }
+                    }
+                }
+                // SAFETY: done: nobody else touches `r` any more
+                unsafe { (*job.r.get()).take() }.expect("a spawned job stores its result")
+            }
+        };
+        r.unwrap_or_else(|e| resume_unwind(e))
+    }
+}
+
 static ENABLED: AtomicBool = AtomicBool::new(true);
 
 /// Let [`join`] use the helper (the default) or not: tests compare both in one process.
@@ -214,6 +330,25 @@ mod tests {
             assert_eq!((a, b), (1, 2));
             assert!(v[..32].iter().all(|&x| x == i) && v[32..].iter().all(|&x| x == i + 1));
         }
+    }
+
+    #[test]
+    fn spawned_jobs_return_their_results_whoever_runs_them() {
+        for i in 0..500u64 {
+            let p = spawn(move || (0..1000u64).map(|k| k * i).sum::<u64>());
+            // sometimes the caller takes the job back, sometimes it waits for the helper
+            if i % 3 == 0 {
+                std::thread::yield_now();
+            }
+            // joins while it runs: both halves here, results unchanged
+            assert_eq!(join(|| i, || i + 1), (i, i + 1));
+            assert_eq!(p.wait(), 499_500 * i);
+        }
+        // the helper is free again afterwards
+        assert_eq!(join(|| 5, || 6), (5, 6));
+        let r = catch_unwind(|| spawn(|| -> u32 { panic!("spawned") }).wait());
+        assert!(r.is_err());
+        assert_eq!(spawn(|| 7).wait(), 7);
     }
 
     #[test]

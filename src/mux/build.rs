@@ -303,6 +303,24 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
 }
 
 impl Built {
+    /// A fixed-schedule NLP built with every plant driven at every step (`build(ens,
+    /// Schedule(all true))`) turned into the one of `mask`: the schedule changes only the bounds
+    /// of the controls (a plant not driven at step t has its controls fixed at 0), so this
+    /// sets them as [`build`] would for `mask`; the pattern, scales and elements are the same.
+    pub fn set_schedule(&mut self, ens: &Ensemble, mask: &[Vec<bool>]) {
+        debug_assert_eq!(self.ctrl, CtrlMap::Direct);
+        for (i, p) in ens.plants.iter().enumerate() {
+            for (t, row) in mask.iter().enumerate().take(ens.n) {
+                let c = self.ci[i][t];
+                for k in 0..p.model.nu() {
+                    let (lo, hi) = if row[i] { (p.ulo[k], p.uhi[k]) } else { (0.0, 0.0) };
+                    self.nlp.xl[c + k] = lo;
+                    self.nlp.xu[c + k] = hi;
+                }
+            }
+        }
+    }
+
     /// Physical variable vector from a trajectory (z recomputed from controls; relaxed
     /// blocks from `traj.w` when present, else w = m/M and v = u / w clipped).
     pub fn pack(&self, ens: &Ensemble, traj: &Trajectory) -> Vec<f64> {
@@ -553,6 +571,32 @@ mod tests {
         let mut ens = scen(name);
         ens.n = 6;
         ens
+    }
+
+    #[test]
+    fn a_schedule_set_on_the_all_driven_nlp_is_the_nlp_built_for_it() {
+        for name in SMALL {
+            let ens = small(name);
+            let mm = ens.plants.len();
+            // plants driven in turn, one step with none, one with all
+            let mut mask: Vec<Vec<bool>> = (0..ens.n).map(|t| (0..mm).map(|i| t % mm == i).collect()).collect();
+            mask[1] = vec![false; mm];
+            mask[2] = vec![true; mm];
+            let direct = build(&ens, &Formulation::Schedule(mask.clone()));
+            let mut b = build(&ens, &Formulation::Schedule(vec![vec![true; mm]; ens.n]));
+            assert_ne!(b.nlp.var_bounds(), direct.nlp.var_bounds(), "{name}: the masks differ");
+            b.set_schedule(&ens, &mask);
+            assert_eq!(b.nlp.var_bounds(), direct.nlp.var_bounds(), "{name}");
+            assert_eq!(b.nlp.con_bounds(), direct.nlp.con_bounds(), "{name}");
+            assert_eq!(b.nlp.jac_structure(), direct.nlp.jac_structure(), "{name}");
+            assert_eq!(b.nlp.hess_structure(), direct.nlp.hess_structure(), "{name}");
+            assert_eq!(b.nlp.scale, direct.nlp.scale, "{name}");
+            assert_eq!(
+                (&b.xi, &b.ci, &b.dyn_row),
+                (&direct.xi, &direct.ci, &direct.dyn_row),
+                "{name}"
+            );
+        }
     }
 
     /// [`small`] with a running state cost on the first plant (for its closed-form gradient),

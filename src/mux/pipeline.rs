@@ -135,21 +135,24 @@ pub fn solve_phase(
 }
 
 /// [`solve_phase`] from `start`, or from the initial guess, worked out while the NLP is built
-/// (on the helper thread: both take about a millisecond at N = 1170).
-fn solve_from(
+/// (on the helper thread: both take about a millisecond at N = 1170). `then` runs once both
+/// are done, before the solve starts; its result comes back with the solve's.
+fn solve_from<P>(
     ens: &Ensemble,
     name: &str,
     form: &Formulation,
     start: Option<&Trajectory>,
     opts: &RunOptions,
     warm: bool,
-) -> Result<(Trajectory, Phase, Built, ipopt::Solution), RunError> {
+    then: impl FnOnce() -> P,
+) -> Result<((Trajectory, Phase, Built, ipopt::Solution), P), RunError> {
     let t0 = Instant::now();
     let (b, guess) = crate::par::join(
         || build(ens, form),
         || start.cloned().unwrap_or_else(|| initial_guess(ens, None)),
     );
-    solve_built(ens, name, form, b, &guess, opts, warm, t0)
+    let p = then();
+    Ok((solve_built(ens, name, form, b, &guess, opts, warm, t0)?, p))
 }
 
 /// [`solve_phase`] with the NLP built (`t0`: when the phase started).
@@ -326,7 +329,7 @@ pub struct RoundOptions {
 
 /// The paper's z-state NLP from `start` (or the boundary-condition guess).
 pub fn zstate(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Result<MethodResult, RunError> {
-    let (traj, ph, _, _) = solve_from(ens, "zstate", &Formulation::ZState, start, opts, start.is_some())?;
+    let ((traj, ph, _, _), ()) = solve_from(ens, "zstate", &Formulation::ZState, start, opts, start.is_some(), || ())?;
     Ok(MethodResult {
         traj,
         status: ph.status,
@@ -381,7 +384,7 @@ pub fn mpcc(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Re
 
 /// The relaxation alone.
 pub fn relax(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> Result<MethodResult, RunError> {
-    let (traj, ph, _, _) = solve_from(ens, "relax", &Formulation::Relax, start, opts, false)?;
+    let ((traj, ph, _, _), ()) = solve_from(ens, "relax", &Formulation::Relax, start, opts, false, || ())?;
     let lb = ph.status.is_solved().then_some(ph.objective);
     Ok(MethodResult {
         traj: traj.clone(),
@@ -394,7 +397,9 @@ pub fn relax(ens: &Ensemble, start: Option<&Trajectory>, opts: &RunOptions) -> R
     })
 }
 
-/// A fixed-schedule solve, then switching improvements while the cost drops.
+/// A fixed-schedule solve, then switching improvements while the cost drops. `built`: the
+/// schedule's NLP when it is already built (for `mask`).
+#[allow(clippy::too_many_arguments)]
 pub fn schedule(
     ens: &Ensemble,
     mask: Vec<Vec<bool>>,
@@ -403,8 +408,13 @@ pub fn schedule(
     improve: bool,
     lower_bound: Option<f64>,
     phases: &mut Vec<Phase>,
+    built: Option<Built>,
 ) -> Result<(Trajectory, SolveStatus, Option<Vec<Vec<Vec<f64>>>>, usize), RunError> {
-    let (mut traj, ph, b, sol) = solve_phase(ens, "schedule", &Formulation::Schedule(mask.clone()), start, opts, true)?;
+    let form = Formulation::Schedule(mask.clone());
+    let (mut traj, ph, b, sol) = match built {
+        Some(b) => solve_built(ens, "schedule", &form, b, start, opts, true, Instant::now())?,
+        None => solve_phase(ens, "schedule", &form, start, opts, true)?,
+    };
     let mut status = ph.status;
     let mut best_obj = ph.objective;
     phases.push(ph);
@@ -494,7 +504,16 @@ pub fn pipeline(
     round: RoundOptions,
 ) -> Result<MethodResult, RunError> {
     let mut phases = vec![];
-    let (relaxed, ph, _, _) = solve_from(ens, "relax", &Formulation::Relax, start, opts, false)?;
+    // the schedule's NLP does not depend on the schedule but for its control bounds: built on
+    // the helper while Ipopt sets up the relaxation (it has nothing to do then), with every
+    // plant driven, and given the rounded schedule's bounds later (Built::set_schedule).
+    // Paper satellites at h = 0.1: from the relaxation's end to the schedule's solve 2.0-2.4
+    // -> 0.8-1.0 ms, the relaxation's setup unchanged (3.5-4.0 ms to its first factorization)
+    let all = vec![vec![true; ens.plants.len()]; ens.n];
+    let ((relaxed, ph, _, _), template) = solve_from(ens, "relax", &Formulation::Relax, start, opts, false, || {
+        let ens = ens.clone();
+        crate::par::spawn(move || build(&ens, &Formulation::Schedule(all)))
+    })?;
     let relax_ok = ph.status.is_solved();
     let lb = relax_ok.then_some(ph.objective);
     let relax_status = ph.status;
@@ -553,7 +572,9 @@ pub fn pipeline(
             }
         }
     }
-    let (traj, status, adj, changed) = schedule(ens, mask, &start2, opts, opts.improve, lb, &mut phases)?;
+    let mut b = template.wait();
+    b.set_schedule(ens, &mask);
+    let (traj, status, adj, changed) = schedule(ens, mask, &start2, opts, opts.improve, lb, &mut phases, Some(b))?;
     Ok(MethodResult {
         traj,
         status,
