@@ -411,7 +411,7 @@ pub fn schedule(
     built: Option<Built>,
 ) -> Result<(Trajectory, SolveStatus, Option<Vec<Vec<Vec<f64>>>>, usize), RunError> {
     let form = Formulation::Schedule(mask.clone());
-    let (mut traj, ph, b, sol) = match built {
+    let (mut traj, ph, mut b, sol) = match built {
         Some(b) => solve_built(ens, "schedule", &form, b, start, opts, true, Instant::now())?,
         None => solve_phase(ens, "schedule", &form, start, opts, true)?,
     };
@@ -465,14 +465,20 @@ pub fn schedule(
                 continue;
             }
             round += 1;
-            let (t2, ph2, b2, sol2) = solve_phase(
+            // the same NLP with the new schedule's control bounds (Built::set_schedule) instead
+            // of a new build
+            b.set_schedule(ens, &m2);
+            let (t2, ph2, b2, sol2) = solve_built(
                 ens,
                 &format!("improve-{round}"),
                 &Formulation::Schedule(m2.clone()),
+                b,
                 &start2,
                 opts,
                 true,
+                Instant::now(),
             )?;
+            b = b2;
             let ok = ph2.status.is_solved() && ph2.objective < best_obj;
             let obj2 = ph2.objective;
             phases.push(ph2);
@@ -481,7 +487,7 @@ pub fn schedule(
                 traj = t2;
                 mask = m2;
                 changed += take;
-                adj = Some(adjoints_from_solution(ens, &b2, &sol2));
+                adj = Some(adjoints_from_solution(ens, &b, &sol2));
                 status = SolveStatus::Solved;
                 k_take = take * 2;
             } else {
