@@ -518,7 +518,11 @@ pub fn pipeline(
     let all = vec![vec![true; ens.plants.len()]; ens.n];
     let ((relaxed, ph, _, _), template) = solve_from(ens, "relax", &Formulation::Relax, start, opts, false, || {
         let ens = ens.clone();
-        crate::par::spawn(move || build(&ens, &Formulation::Schedule(all)))
+        crate::par::spawn(move || {
+            let mut b = build(&ens, &Formulation::Schedule(all));
+            b.nlp.prepare();
+            b
+        })
     })?;
     let relax_ok = ph.status.is_solved();
     let lb = relax_ok.then_some(ph.objective);

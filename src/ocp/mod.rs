@@ -889,6 +889,22 @@ impl Builder {
 }
 
 impl ElementNlp {
+    /// Work the first Jacobian evaluation would do once, done now: the constant columns (the
+    /// variables that enter linearly; their values do not depend on the point, so they are
+    /// evaluated at 0) and the split of the callbacks in halves. For an NLP built ahead of its
+    /// solve on the helper thread (the fixed schedule's).
+    pub fn prepare(&mut self) {
+        self.ensure_halves();
+        if self.jac_const.is_none() {
+            let x = vec![0.0; self.scale.len()];
+            let mut c = vec![0.0; crate::ipopt::Nlp::jac_nnz(self)];
+            self.jac_columns(&x, &mut c, false);
+            if c.iter().all(|a| a.is_finite()) {
+                self.jac_const = Some(c);
+            }
+        }
+    }
+
     /// Scaled vector from physical values.
     pub fn to_scaled(&self, x: &[f64]) -> Vec<f64> {
         x.iter().zip(&self.scale).map(|(a, s)| a / s).collect()
