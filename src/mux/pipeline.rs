@@ -501,6 +501,10 @@ pub fn schedule(
     Ok((traj, status, adj, changed))
 }
 
+/// Up to this many plant-steps (N times M) the pipeline builds the fixed-schedule NLP while
+/// the relaxation runs (about 10 MB of NLP at the limit).
+const PREBUILD_MAX_STEPS: usize = 20_000;
+
 /// Default pipeline: relax -> round -> schedule -> improve (the last unless `opts.improve` is
 /// false).
 pub fn pipeline(
@@ -514,14 +518,19 @@ pub fn pipeline(
     // the helper while Ipopt sets up the relaxation (it has nothing to do then), with every
     // plant driven, and given the rounded schedule's bounds later (Built::set_schedule).
     // Paper satellites at h = 0.1: from the relaxation's end to the schedule's solve 2.0-2.4
-    // -> 0.8-1.0 ms, the relaxation's setup unchanged (3.5-4.0 ms to its first factorization)
+    // -> 0.8-1.0 ms, the relaxation's setup unchanged (3.5-4.0 ms to its first factorization).
+    // Not for large horizons, where the NLP held through the relaxation would add to its peak
+    // memory (about 250 MiB at N = 100,000) and its build is a small part of the run
+    let ahead = ens.n * ens.plants.len() <= PREBUILD_MAX_STEPS;
     let all = vec![vec![true; ens.plants.len()]; ens.n];
     let ((relaxed, ph, _, _), template) = solve_from(ens, "relax", &Formulation::Relax, start, opts, false, || {
-        let ens = ens.clone();
-        crate::par::spawn(move || {
-            let mut b = build(&ens, &Formulation::Schedule(all));
-            b.nlp.prepare();
-            b
+        ahead.then(|| {
+            let ens = ens.clone();
+            crate::par::spawn(move || {
+                let mut b = build(&ens, &Formulation::Schedule(all));
+                b.nlp.prepare();
+                b
+            })
         })
     })?;
     let relax_ok = ph.status.is_solved();
@@ -582,9 +591,12 @@ pub fn pipeline(
             }
         }
     }
-    let mut b = template.wait();
-    b.set_schedule(ens, &mask);
-    let (traj, status, adj, changed) = schedule(ens, mask, &start2, opts, opts.improve, lb, &mut phases, Some(b))?;
+    let built = template.map(|p| {
+        let mut b = p.wait();
+        b.set_schedule(ens, &mask);
+        b
+    });
+    let (traj, status, adj, changed) = schedule(ens, mask, &start2, opts, opts.improve, lb, &mut phases, built)?;
     Ok(MethodResult {
         traj,
         status,
