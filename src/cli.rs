@@ -643,6 +643,10 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     if a.json {
         println!("{}", serde_json::to_string(&summary).unwrap_or_default());
     }
+    // the process ends with this command: what the solve built (trajectories of small vectors
+    // per step, the JSON tree, the scenario) is left to the OS instead of being freed piece by
+    // piece, 0.3-0.5 ms at h = 0.1 (in-process trace)
+    std::mem::forget((res, ens, report, summary, meta, outputs));
     Ok(if interrupted {
         130
     } else if ok {
