@@ -12,9 +12,10 @@
 /// The heap's first 64 MiB are also laid out at once and marked for transparent huge pages
 /// (`madvise(MADV_HUGEPAGE)`, what glibc's `glibc.malloc.hugetlb=1` tunable does; a no-op where
 /// the kernel's THP mode is `never`): a solve then takes one fault per 2 MiB it touches instead
-/// of one per 4 KiB page. Paper satellites at h = 0.1: 4,563 -> 1,179 page faults, h = 0.5
-/// 1,175 -> 667 (the rest is the process start and the helper thread's memory). Memory reserved
-/// beyond that is not touched until used; the heap grows past 64 MiB in ordinary pages.
+/// of one per 4 KiB page. Paper satellites at h = 0.1: 4,563 -> 1,416 page faults, h = 0.5
+/// 1,175 -> 672 (the rest is the process start and the helper thread's memory); 30 / 50
+/// interleaved rounds, medians 128.1 -> 121.3 ms and 29.75 -> 29.25 ms. Memory reserved beyond
+/// that is not touched until used; the heap grows past 64 MiB in ordinary pages.
 pub fn prepare() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt, sbrk(0), malloc/free and madvise(MADV_HUGEPAGE) on the heap's own range
