@@ -359,27 +359,52 @@ impl Kkt {
         // factorization, else the whole order is cut by `order_for_two`. On the relaxations
         // (chains in time) the level sets win and the cut's second minimum degree order is saved:
         // relaxation analysis at h = 0.1 6.7-9.2 -> 6.1-7.3 ms (six alternating runs)
-        let try_nd = self.split && self.level_sets != Some(false) && nb >= SPLIT_MIN_BLOCKS;
-        let ((mut perm, mut pinv, mut parent, mut lnz, cost), nd) = crate::par::join(
-            || {
-                let (perm, pinv) = match amd::order(nb, &ap, &ai, &amd::Control::default()) {
-                    Ok((p, pi, _)) => (p, pi),
-                    Err(_) => ((0..nb).collect(), (0..nb).collect()),
-                };
+        //
+        // A graph of decoupled pieces (a fixed schedule: one chain per plant) is ordered piece by
+        // piece instead, the pieces in two groups of about equal size, one group per thread:
+        // minimum degree never couples two pieces, so the fill is that of the whole graph's
+        // order (on the shipped scenarios the factors, and so the results, are the same bits).
+        // Schedule analysis at h = 0.1 (20 interleaved runs, medians) 2.56 -> 2.30 ms, fleet of
+        // four 4.70 -> 4.53 ms
+        let groups = (nb >= SPLIT_MIN_BLOCKS).then(|| component_groups(&ap, &ai)).flatten();
+        let try_nd = groups.is_none() && self.split && self.level_sets != Some(false) && nb >= SPLIT_MIN_BLOCKS;
+        let whole = || match amd::order(nb, &ap, &ai, &amd::Control::default()) {
+            Ok((p, pi, _)) => (p, pi),
+            Err(_) => ((0..nb).collect(), (0..nb).collect()),
+        };
+        let by_pieces = groups.as_ref().and_then(|(ga, gb)| {
+            let (oa, ob) = crate::par::join(
+                || amd_with_clique(&ap, &ai, ga, &[]),
+                || amd_with_clique(&ap, &ai, gb, &[]),
+            );
+            let mut o = oa?;
+            o.extend(ob?);
+            let pi = inverse(&o);
+            Some((o, pi))
+        });
+        let ((mut perm, mut pinv, mut parent, mut lnz, cost), nd) = match by_pieces {
+            Some((perm, pinv)) => {
                 let (parent, lnz, cost) = etree(&ap, &ai, &perm, &pinv);
-                (perm, pinv, parent, lnz, cost)
-            },
-            || {
-                let (order, cut) = if try_nd {
-                    level_set_order(&ap, &ai)?
-                } else {
-                    return None;
-                };
-                let pinv = inverse(&order);
-                let (parent, lnz, cost) = etree(&ap, &ai, &order, &pinv);
-                Some((order, pinv, parent, lnz, cost, cut))
-            },
-        );
+                ((perm, pinv, parent, lnz, cost), None)
+            }
+            None => crate::par::join(
+                || {
+                    let (perm, pinv) = whole();
+                    let (parent, lnz, cost) = etree(&ap, &ai, &perm, &pinv);
+                    (perm, pinv, parent, lnz, cost)
+                },
+                || {
+                    let (order, cut) = if try_nd {
+                        level_set_order(&ap, &ai)?
+                    } else {
+                        return None;
+                    };
+                    let pinv = inverse(&order);
+                    let (parent, lnz, cost) = etree(&ap, &ai, &order, &pinv);
+                    Some((order, pinv, parent, lnz, cost, cut))
+                },
+            ),
+        };
         let mut cut = [0, 0];
         let seq: f64 = cost.iter().sum();
         let fill: usize = lnz.iter().sum();
@@ -1223,6 +1248,54 @@ fn amd_with_clique(ap: &[usize], ai: &[usize], part: &[usize], sep: &[usize]) ->
     Some(sub.into_iter().filter(|&i| i < nr).map(|i| part[i]).collect())
 }
 
+/// The blocks of a graph whose largest connected component holds less than 90% of them, in
+/// two groups of whole components of about equal size (the largest components first, each to
+/// the smaller group; each group in increasing block order), or None for a graph that is one
+/// piece (or nearly).
+fn component_groups(ap: &[usize], ai: &[usize]) -> Option<(Vec<usize>, Vec<usize>)> {
+    let nb = ap.len() - 1;
+    let mut comp = vec![NONE; nb];
+    let mut sizes: Vec<usize> = Vec::new();
+    let mut stack: Vec<usize> = Vec::new();
+    for v in 0..nb {
+        if comp[v] != NONE {
+            continue;
+        }
+        let c = sizes.len() as u32;
+        comp[v] = c;
+        stack.push(v);
+        let mut size = 0;
+        while let Some(u) = stack.pop() {
+            size += 1;
+            for &x in &ai[ap[u]..ap[u + 1]] {
+                if comp[x] == NONE {
+                    comp[x] = c;
+                    stack.push(x);
+                }
+            }
+        }
+        sizes.push(size);
+    }
+    let largest = sizes.iter().copied().max().unwrap_or(0);
+    if sizes.len() < 2 || largest * 10 >= nb * 9 {
+        return None;
+    }
+    let mut by_size: Vec<usize> = (0..sizes.len()).collect();
+    by_size.sort_by_key(|&c| std::cmp::Reverse(sizes[c]));
+    let mut in_b = vec![false; sizes.len()];
+    let (mut na, mut nbb) = (0, 0);
+    for c in by_size {
+        if na <= nbb {
+            na += sizes[c];
+        } else {
+            nbb += sizes[c];
+            in_b[c] = true;
+        }
+    }
+    let (gb, ga): (Vec<usize>, Vec<usize>) = (0..nb).partition(|&v| in_b[comp[v] as usize]);
+    (!ga.is_empty() && !gb.is_empty()).then_some((ga, gb))
+}
+
 /// Nested dissection by level sets: breadth-first levels from a pseudo-peripheral block of the
 /// largest connected component (on these graphs, time runs along the levels), the middle level
 /// as the separator, each side by [`amd_with_clique`]; the blocks outside that component (blocks
@@ -1583,6 +1656,33 @@ mod tests {
     /// Long horizons are cut in two (a spine cut for one chain, two subtrees for two): the same
     /// inertia as the order in one part, a small residual, and the same bits whichever thread
     /// runs which half, with and without AVX.
+    #[test]
+    fn decoupled_pieces_go_whole_into_two_groups_of_about_equal_size() {
+        // paths of 5, 4, 3 and 2 blocks, and one block alone; as a symmetric graph
+        let pieces: [&[usize]; 5] = [&[0, 1, 2, 3, 4], &[5, 6, 7, 8], &[9, 10, 11], &[12, 13], &[14]];
+        let mut adj = vec![vec![]; 15];
+        for p in pieces {
+            for w in p.windows(2) {
+                adj[w[0]].push(w[1]);
+                adj[w[1]].push(w[0]);
+            }
+        }
+        let mut ap = vec![0];
+        let mut ai = vec![];
+        for a in &mut adj {
+            a.sort_unstable();
+            ai.extend(a.iter().copied());
+            ap.push(ai.len());
+        }
+        let (ga, gb) = component_groups(&ap, &ai).expect("five pieces");
+        // largest first, each to the smaller group: 5 | 4, 3 -> 5 + 2 + 1 = 8 against 4 + 3 = 7
+        assert_eq!(ga, vec![0, 1, 2, 3, 4, 12, 13, 14]);
+        assert_eq!(gb, vec![5, 6, 7, 8, 9, 10, 11]);
+        // one piece (or 90% in one): no groups
+        let (ap1, ai1): (Vec<usize>, Vec<usize>) = (vec![0, 1, 3, 5, 7, 8], vec![1, 0, 2, 1, 3, 2, 4, 3]);
+        assert!(component_groups(&ap1, &ai1).is_none());
+    }
+
     #[test]
     fn a_horizon_cut_in_two_factors_and_solves_like_one_part() {
         let chain = || {
