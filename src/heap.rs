@@ -1,5 +1,4 @@
-//! The allocator's setup for a solve: freed memory kept for the next allocations, the heap's
-//! first 64 MiB in transparent huge pages.
+//! The allocator's setup for a solve: freed memory kept for the next allocations.
 
 /// glibc's allocator keeps memory a solve frees for the allocations that follow, instead of
 /// handing it back to the kernel and faulting it in again, zeroed: blocks up to 64 MiB come from
@@ -9,33 +8,16 @@
 /// 0.99-1.06 s and page faults 758,560 -> 352,033 for 40 MB more peak memory; no change on the
 /// paper scenarios (README, "Speed at scale").
 ///
-/// The heap's first 64 MiB are also laid out at once and marked for transparent huge pages
-/// (`madvise(MADV_HUGEPAGE)`, what glibc's `glibc.malloc.hugetlb=1` tunable does; a no-op where
-/// the kernel's THP mode is `never`): a solve then takes one fault per 2 MiB it touches instead
-/// of one per 4 KiB page. Paper satellites at h = 0.1: 4,563 -> 1,416 page faults, h = 0.5
-/// 1,175 -> 672 (the rest is the process start and the helper thread's memory); 30 / 50
-/// interleaved rounds, medians 128.1 -> 121.3 ms and 29.75 -> 29.25 ms. Memory reserved beyond
-/// that is not touched until used; the heap grows past 64 MiB in ordinary pages.
+/// Not done: marking the heap for transparent huge pages (`MADV_HUGEPAGE` on its first 64 MiB,
+/// what glibc's `glibc.malloc.hugetlb=1` does). It cut the page faults (4,563 -> 1,416 at
+/// h = 0.1) and the median time, but on this VM some runs then spent tens of milliseconds in
+/// the kernel zeroing fresh huge pages: 50 interleaved rounds at h = 0.1, mean 104.7 against
+/// 91.5 ms, 90th percentile 174.3 against 103.8 ms (README, "Speed at scale").
 pub fn prepare() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt, sbrk(0), malloc/free and madvise(MADV_HUGEPAGE) on the heap's own range
-    // change allocator parameters and page-size hints only; called before any thread starts
+    // SAFETY: mallopt only changes allocator parameters; called before any thread starts
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 64 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
-        const HUGE: usize = 2 << 20;
-        const PAD: i32 = 64 << 20;
-        let before = libc::sbrk(0) as usize;
-        // one allocation larger than what the heap has left makes glibc extend it by PAD more
-        libc::mallopt(libc::M_TOP_PAD, PAD);
-        let p = libc::malloc(4 << 20);
-        libc::free(std::hint::black_box(p));
-        // glibc's default again: later growth in small steps
-        libc::mallopt(libc::M_TOP_PAD, 128 << 10);
-        let after = libc::sbrk(0) as usize;
-        let (a, b) = ((before + HUGE - 1) & !(HUGE - 1), after & !(HUGE - 1));
-        if before != usize::MAX && after != usize::MAX && b > a {
-            libc::madvise(a as *mut libc::c_void, b - a, libc::MADV_HUGEPAGE);
-        }
     }
 }
