@@ -209,19 +209,21 @@ pub struct Pending<T: Send + 'static>(PendingState<T>);
 
 enum PendingState<T: Send + 'static> {
     Ready(std::thread::Result<T>),
-    Posted(&'static Helper, std::sync::Arc<Background<T>>),
+    Posted(std::sync::Arc<Background<T>>),
 }
 
 /// A spawned job and its result, shared by the helper and the [`Pending`] handle.
 struct Background<T> {
     f: UnsafeCell<Option<Box<dyn FnOnce() -> T + Send>>>,
     r: UnsafeCell<Option<std::thread::Result<T>>>,
+    /// whoever sets it first (the helper when it starts the job, or [`Pending::wait`]) runs `f`
+    taken: AtomicBool,
+    /// the helper has stored `r`
     done: AtomicBool,
 }
 
-// SAFETY: `f` and `r` are touched by one thread at a time: the helper between taking the job
-// (POSTED -> RUNNING) and setting `done` (release), the handle before posting, after taking it
-// back (POSTED -> IDLE) or after seeing `done` (acquire).
+// SAFETY: `f` is touched only by the one thread that set `taken`; `r` only by the helper before
+// it sets `done` (release) and by the handle after it saw `done` (acquire).
 unsafe impl<T: Send> Sync for Background<T> {}
 
 /// Run `f` on the helper thread while the caller goes on; [`Pending::wait`] returns its result.
@@ -239,50 +241,47 @@ pub fn spawn<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> Pendi
     let job = std::sync::Arc::new(Background {
         f: UnsafeCell::new(Some(Box::new(f) as Box<dyn FnOnce() -> T + Send>)),
         r: UnsafeCell::new(None),
+        taken: AtomicBool::new(false),
         done: AtomicBool::new(false),
     });
     unsafe fn call<T>(p: *const ()) {
-        // SAFETY: `p` came from `Arc::into_raw` in `spawn` (the helper's reference, given back
-        // here); the helper alone touches `f` and `r` until `done`
+        // SAFETY: `p` came from `Arc::into_raw` in `spawn`: the helper's reference, given back
         let job = unsafe { std::sync::Arc::from_raw(p as *const Background<T>) };
-        if let Some(f) = unsafe { (*job.f.get()).take() } {
-            let r = catch_unwind(AssertUnwindSafe(f));
-            unsafe { *job.r.get() = Some(r) };
+        if !job.taken.swap(true, Ordering::AcqRel) {
+            // SAFETY: we set `taken`: `f` is ours, and `r` until `done`
+            if let Some(f) = unsafe { (*job.f.get()).take() } {
+                let r = catch_unwind(AssertUnwindSafe(f));
+                unsafe { *job.r.get() = Some(r) };
+            }
+            job.done.store(true, Ordering::Release);
         }
-        job.done.store(true, Ordering::Release);
     }
     let jr = JobRef {
         data: std::sync::Arc::into_raw(job.clone()) as *const (),
         call: call::<T>,
         detached: true,
     };
-    // SAFETY: state is IDLE and we hold `busy`: the helper does not read `job` now
+    // SAFETY: state is IDLE and we hold `busy`: the helper does not read `job` now. From here the
+    // helper owns the post: it runs (or, if `wait` took the job first, just retires) it, and then
+    // frees itself
     unsafe { *h.job.get() = Some(jr) };
     h.state.store(POSTED, Ordering::Release);
     h.thread.unpark();
-    Pending(PendingState::Posted(h, job))
+    Pending(PendingState::Posted(job))
 }
 
 impl<T: Send + 'static> Pending<T> {
-    /// The job's result: taken back and run here if the helper has not started it, else
-    /// waited for. A panic in the job is resumed here.
+    /// The job's result: run here if the helper has not started it, else waited for. A panic in
+    /// the job is resumed here.
     pub fn wait(self) -> T {
         let r = match self.0 {
             PendingState::Ready(r) => r,
-            PendingState::Posted(h, job) => {
-                if h.state
-                    .compare_exchange(POSTED, IDLE, Ordering::AcqRel, Ordering::Acquire)
-                    .is_ok()
-                {
-                    // the helper never started it: run it here (the helper's reference to the
-                    // job is given back through the same call), then free the helper
-                    // SAFETY: the helper can no longer take the job; we hold `busy` for it
-                    unsafe {
-                        if let Some(j) = (*h.job.get()).take() {
-                            (j.call)(j.data);
-                        }
-                    }
-                    h.busy.store(false, Ordering::Release);
+            PendingState::Posted(job) => {
+                if !job.taken.swap(true, Ordering::AcqRel) {
+                    // the helper has not started it: here, now (the helper retires the post)
+                    // SAFETY: we set `taken`: `f` is ours
+                    let f = unsafe { (*job.f.get()).take() }.expect("a spawned job runs once");
+                    catch_unwind(AssertUnwindSafe(f))
                 } else {
                     let mut spins = 0u32;
                     while !job.done.load(Ordering::Acquire) {
@@ -292,9 +291,9 @@ impl<T: Send + 'static> Pending<T> {
                             std::thread::yield_now();
                         }
                     }
+                    // SAFETY: done: nobody else touches `r` any more
+                    unsafe { (*job.r.get()).take() }.expect("a spawned job stores its result")
                 }
-                // SAFETY: done: nobody else touches `r` any more
-                unsafe { (*job.r.get()).take() }.expect("a spawned job stores its result")
             }
         };
         r.unwrap_or_else(|e| resume_unwind(e))
