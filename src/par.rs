@@ -136,6 +136,16 @@ fn work(h: &'static Helper) -> ! {
     }
 }
 
+/// The helper, taken for one caller (its `busy` flag set), when there is one, it is enabled and
+/// no other caller has it.
+fn claim() -> Option<&'static Helper> {
+    helper().filter(|_| ENABLED.load(Ordering::Relaxed)).filter(|h| {
+        h.busy
+            .compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed)
+            .is_ok()
+    })
+}
+
 /// Run `a` and `b`, `b` on the helper thread when it is free and starts in time; returns both
 /// results. A panic in either is resumed here after both have finished.
 pub fn join<RA, RB>(a: impl FnOnce() -> RA + Send, b: impl FnOnce() -> RB + Send) -> (RA, RB)
@@ -143,11 +153,7 @@ where
     RA: Send,
     RB: Send,
 {
-    let Some(h) = helper().filter(|_| ENABLED.load(Ordering::Relaxed)).filter(|h| {
-        h.busy
-            .compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed)
-            .is_ok()
-    }) else {
+    let Some(h) = claim() else {
         return (a(), b());
     };
     struct Job<F, R> {
@@ -231,11 +237,7 @@ unsafe impl<T: Send> Sync for Background<T> {}
 /// do. While it runs the helper is taken: [`join`]s meanwhile run both halves on their caller.
 /// Without a free helper (one core, `MUXOCP_THREADS=1`, in use) `f` runs here, now.
 pub fn spawn<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> Pending<T> {
-    let Some(h) = helper().filter(|_| ENABLED.load(Ordering::Relaxed)).filter(|h| {
-        h.busy
-            .compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed)
-            .is_ok()
-    }) else {
+    let Some(h) = claim() else {
         return Pending(PendingState::Ready(catch_unwind(AssertUnwindSafe(f))));
     };
     let job = std::sync::Arc::new(Background {

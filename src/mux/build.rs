@@ -140,12 +140,6 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
                 lo.extend_from_slice(&p.ulo);
                 hi.extend_from_slice(&p.uhi);
                 sc.extend(p.uscale());
-                if let Formulation::Schedule(mask) = form
-                    && !mask[t][i]
-                {
-                    lo.iter_mut().for_each(|v| *v = 0.0);
-                    hi.iter_mut().for_each(|v| *v = 0.0);
-                }
                 if ctrl == CtrlMap::Relaxed {
                     sc.push(1.0);
                     lo.push(0.0);
@@ -292,21 +286,26 @@ pub fn build(ens: &Ensemble, form: &Formulation) -> Built {
     b.drop_zero_pairs = ldl;
     b.drop_zero_entries = ldl && ens.plants.len() <= DROP_ZERO_ENTRIES_MAX_PLANTS;
     let nlp = b.build(obj_scale);
-    Built {
+    let mut built = Built {
         nlp,
         xi,
         ci,
         zi,
         ctrl,
         dyn_row,
+    };
+    // a schedule fixes the controls of the plants it does not drive at 0: their bounds only
+    if let Formulation::Schedule(mask) = form {
+        built.set_schedule(ens, mask);
     }
+    built
 }
 
 impl Built {
-    /// A fixed-schedule NLP built with every plant driven at every step (`build(ens,
-    /// Schedule(all true))`) turned into the one of `mask`: the schedule changes only the bounds
-    /// of the controls (a plant not driven at step t has its controls fixed at 0), so this
-    /// sets them as [`build`] would for `mask`; the pattern, scales and elements are the same.
+    /// The control bounds of the fixed schedule `mask` (a plant not driven at step t has its
+    /// controls fixed at 0, the others get their plant's bounds): all a schedule changes in its
+    /// NLP, so the NLP of one schedule becomes that of another (the pattern, scales and
+    /// elements are the same). [`build`] sets them this way too.
     pub fn set_schedule(&mut self, ens: &Ensemble, mask: &[Vec<bool>]) {
         debug_assert_eq!(self.ctrl, CtrlMap::Direct);
         for (i, p) in ens.plants.iter().enumerate() {

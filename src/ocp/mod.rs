@@ -898,10 +898,17 @@ impl ElementNlp {
         if self.jac_const.is_none() {
             let x = vec![0.0; self.scale.len()];
             let mut c = vec![0.0; crate::ipopt::Nlp::jac_nnz(self)];
-            self.jac_columns(&x, &mut c, false);
-            if c.iter().all(|a| a.is_finite()) {
-                self.jac_const = Some(c);
-            }
+            self.constant_columns(&x, &mut c);
+        }
+    }
+
+    /// The constant Jacobian columns at `x` into `c` (zeros elsewhere), kept for the next
+    /// evaluations when finite (a NaN start is evaluated again).
+    fn constant_columns(&mut self, x: &[f64], c: &mut [f64]) {
+        c.fill(0.0);
+        self.jac_columns(x, c, false);
+        if c.iter().all(|a| a.is_finite()) {
+            self.jac_const = Some(c.to_vec());
         }
     }
 
@@ -1227,15 +1234,7 @@ impl ipopt::Nlp for ElementNlp {
         }
         match &self.jac_const {
             Some(c) => v.copy_from_slice(c),
-            None => {
-                let mut c = vec![0.0; v.len()];
-                self.jac_columns(x, &mut c, false);
-                v.copy_from_slice(&c);
-                // kept for the next evaluations only when finite (a NaN start is evaluated again)
-                if c.iter().all(|a| a.is_finite()) {
-                    self.jac_const = Some(c);
-                }
-            }
+            None => self.constant_columns(x, v),
         }
         self.jac_columns(x, v, true);
     }
