@@ -111,6 +111,10 @@ struct Symbolic {
     /// by the tests)
     #[allow(dead_code)]
     by_level_sets: bool,
+    /// for each block k, the assembly entries of the later rows in block column k (`asm`
+    /// indices, CSR): with row k's own entries, all that sets k's scale. Built the first time a
+    /// pivot is small enough to need its exact scale
+    col_asm: std::sync::OnceLock<(Vec<usize>, Vec<u32>)>,
 }
 
 /// Counts of one factorization.
@@ -149,7 +153,6 @@ pub struct Kkt {
 struct Work {
     lnz: Vec<usize>,
     z: Vec<B>,
-    scale: Vec<f64>,
     x: Vec<[f64; 2]>,
     /// the split groups' forward products with the later rows
     acc: [Vec<[f64; 2]>; 2],
@@ -198,9 +201,9 @@ impl Kkt {
         if vals.len() != self.nnz {
             return Err(Failure::OutOfRange);
         }
-        if !vals.iter().all(|v| v.is_finite()) {
+        let Some(vmax) = max_abs_finite(vals) else {
             return Err(Failure::NotFinite);
-        }
+        };
         if self.sym.is_none() {
             let (sym, (lx, dinv)) = self.analyse(vals);
             (self.sym, self.lx, self.dinv) = (Some(sym), lx, dinv);
@@ -208,7 +211,7 @@ impl Kkt {
             self.rows = Vec::new();
             self.cols = Vec::new();
         }
-        self.numeric(vals, has_avx())
+        self.numeric(vals, vmax, has_avx())
     }
 
     /// Pair multiplier rows with primal columns (maximum matching, largest |value| first).
@@ -540,6 +543,7 @@ impl Kkt {
                     cut,
                     by_level_sets,
                     lt,
+                    col_asm: std::sync::OnceLock::new(),
                 }
             },
             || (touched(nl), touched(nb)),
@@ -549,14 +553,12 @@ impl Kkt {
 
     /// The numeric factorization, with the AVX forms of the inner loops when `avx` (the CPU
     /// has it) and the portable ones otherwise: both give the same bits.
-    fn numeric(&mut self, vals: &[f64], avx: bool) -> Result<Stats, Failure> {
+    fn numeric(&mut self, vals: &[f64], vmax: f64, avx: bool) -> Result<Stats, Failure> {
         let s = self.sym.as_ref().expect("analysed");
         let nb = s.nb;
         let w = &mut self.work;
-        w.scale.clear();
-        w.scale.resize(nb, 0.0);
-        // the later rows' entries may lie in any column: their scales first
-        row_scales(s, vals, s.cut[1]..nb, &mut w.scale, 0);
+        // no block's tolerance exceeds this one (its scale is one of the entries, or 1)
+        let tol_max = PIVOT_TOL * vmax.max(1.0);
         let nl = s.lp[nb];
         self.lx.resize(nl, [0.0; 4]);
         self.dinv.resize(nb, [0.0; 4]);
@@ -575,29 +577,26 @@ impl Kkt {
             let (d0, dr) = self.dinv.split_at_mut(c0);
             let (n0, nr) = w.lnz.split_at_mut(c0);
             let (z0, zr) = w.z.split_at_mut(c0);
-            let (s0, sr) = w.scale.split_at_mut(c0);
-            let part = |lx, dinv, lnz, z, scale, off, lx_off| Part {
+            let part = |lx, dinv, lnz, z, off, lx_off| Part {
                 lx,
                 lx_off,
                 dinv,
                 lnz,
                 z,
-                scale,
                 off,
             };
-            let p0 = part(lx0, d0, n0, z0, s0, 0, 0);
+            let p0 = part(lx0, d0, n0, z0, 0, 0);
             let p1 = part(
                 lx1,
                 &mut dr[..c1 - c0],
                 &mut nr[..c1 - c0],
                 &mut zr[..c1 - c0],
-                &mut sr[..c1 - c0],
                 c0,
                 s.lp[c0],
             );
             let (a, b) = crate::par::join(
-                || rows(avx, s, vals, np, 0..c0, p0),
-                || rows(avx, s, vals, np, c0..c1, p1),
+                || rows(avx, s, vals, np, tol_max, 0..c0, p0),
+                || rows(avx, s, vals, np, tol_max, c0..c1, p1),
             );
             for st in [a?, b?] {
                 stats.negative += st.negative;
@@ -610,10 +609,9 @@ impl Kkt {
             dinv: &mut self.dinv,
             lnz: &mut w.lnz,
             z: &mut w.z,
-            scale: &mut w.scale,
             off: 0,
         };
-        let st = rows(avx, s, vals, np, c1..nb, all)?;
+        let st = rows(avx, s, vals, np, tol_max, c1..nb, all)?;
         stats.negative += st.negative;
         stats.perturbed += st.perturbed;
         Ok(stats)
@@ -715,29 +713,71 @@ struct Part<'a> {
     dinv: &'a mut [B],
     lnz: &'a mut [usize],
     z: &'a mut [B],
-    scale: &'a mut [f64],
     off: usize,
 }
 
-/// Scale of each block row: the largest |value| among its entries (row e's entries in rows
-/// `r`; `scale` holds the rows from `off` on, the columns these entries reach).
-fn row_scales(s: &Symbolic, vals: &[f64], r: std::ops::Range<usize>, scale: &mut [f64], off: usize) {
-    // (values are finite here: plain comparisons, not f64::max and its NaN rules)
-    for e in r {
-        let mut se = scale[e - off];
-        for a in &s.asm[s.asm_p[e]..s.asm_p[e + 1]] {
-            let v = vals[a.t as usize].abs();
-            if v > se {
-                se = v;
-            }
-            let sj = &mut scale[a.j as usize - off];
-            if v > *sj {
-                *sj = v;
+/// Relative pivot tolerance: a pivot block's eigenvalue below this times its scale (the
+/// largest |entry| in its rows, or 1 for rows without entries) is moved to that tolerance.
+const PIVOT_TOL: f64 = 1e-12;
+
+/// The largest |value|, or None when a value is not finite (one pass, four lanes).
+fn max_abs_finite(vals: &[f64]) -> Option<f64> {
+    let mut m = [0.0f64; 4];
+    // 0 x is 0 for a finite x and NaN for an infinite or NaN one
+    let mut nan = [0.0f64; 4];
+    let mut chunks = vals.chunks_exact(4);
+    for c in &mut chunks {
+        for q in 0..4 {
+            let a = c[q].abs();
+            m[q] = if a > m[q] { a } else { m[q] };
+            nan[q] += c[q] * 0.0;
+        }
+    }
+    for &v in chunks.remainder() {
+        let a = v.abs();
+        m[0] = if a > m[0] { a } else { m[0] };
+        nan[0] += v * 0.0;
+    }
+    if nan.iter().any(|x| *x != 0.0) {
+        return None;
+    }
+    Some(m.iter().fold(0.0, |a, &b| if b > a { b } else { a }))
+}
+
+/// Scale of block k: the largest |value| among the entries in its rows (row k's assembly
+/// entries and the later rows' entries in column k), the same whatever the order of the rows.
+fn block_scale(s: &Symbolic, vals: &[f64], k: usize) -> f64 {
+    let (cp, ci) = s.col_asm.get_or_init(|| {
+        let nb = s.nb;
+        let mut cp = vec![0usize; nb + 1];
+        for e in 0..nb {
+            for a in &s.asm[s.asm_p[e]..s.asm_p[e + 1]] {
+                if a.j as usize != e {
+                    cp[a.j as usize + 1] += 1;
+                }
             }
         }
-        let sc = &mut scale[e - off];
-        *sc = sc.max(se);
-    }
+        for j in 0..nb {
+            cp[j + 1] += cp[j];
+        }
+        let mut at = cp.clone();
+        let mut ci = vec![0u32; cp[nb]];
+        for e in 0..nb {
+            for (q, a) in s.asm[s.asm_p[e]..s.asm_p[e + 1]].iter().enumerate() {
+                if a.j as usize != e {
+                    ci[at[a.j as usize]] = (s.asm_p[e] + q) as u32;
+                    at[a.j as usize] += 1;
+                }
+            }
+        }
+        (cp, ci)
+    });
+    let own = s.asm[s.asm_p[k]..s.asm_p[k + 1]].iter();
+    let later = ci[cp[k]..cp[k + 1]].iter().map(|&q| &s.asm[q as usize]);
+    own.chain(later).fold(0.0, |m, a| {
+        let v = vals[a.t as usize].abs();
+        if v > m { v } else { m }
+    })
 }
 
 avx_forms! {
@@ -748,6 +788,7 @@ avx_forms! {
         s: &Symbolic,
         vals: &[f64],
         n_primal: usize,
+        tol_max: f64,
         r: std::ops::Range<usize>,
         p: Part,
     ) -> Result<Stats, Failure> {
@@ -757,14 +798,9 @@ avx_forms! {
             dinv,
             lnz,
             z,
-            scale,
             off,
         } = p;
-        // a split group's rows' scales (the later rows' entries are in already: `numeric` did
-        // them first); the counts of these columns start here
-        if r.end <= s.cut[1] {
-            row_scales(s, vals, r.clone(), scale, off);
-        }
+        // the counts of these columns start here
         lnz[r.start - off..r.end - off].fill(0);
         let mut stats = Stats::default();
         for k in r {
@@ -799,12 +835,17 @@ avx_forms! {
                 lx[p1 - lx_off] = lkj;
                 lnz[j - off] += 1;
             }
-            let sk = scale[k - off];
-            let tol = 1e-12 * if sk > 0.0 { sk } else { 1.0 };
+            // the block's tolerance, from its scale: looked up only for a pivot that could
+            // fall below it (none of them do in most factorizations)
+            let tol = || {
+                let sk = block_scale(s, vals, k);
+                PIVOT_TOL * if sk > 0.0 { sk } else { 1.0 }
+            };
             let (di, neg, pert) = if s.scal[k][1] == NONE {
                 let mut d = dk[0];
-                let pert = d.abs() < tol;
-                if pert {
+                let small = if d.abs() < tol_max { Some(tol()) } else { None };
+                let pert = small.is_some_and(|t| d.abs() < t);
+                if let (true, Some(tol)) = (pert, small) {
                     // the sign its row calls for: + for a primal row, - for a multiplier row
                     d = if (s.scal[k][0] as usize) < n_primal { tol } else { -tol };
                 }
@@ -1457,7 +1498,7 @@ unsafe fn column_update_avx(z: &mut [B], off: usize, li: &[u32], lx: &[B], w: &B
 /// max(|ac|, b^2)); then an eigenvalue below `tol` in magnitude is moved to `tol` (the larger to
 /// +tol, the smaller to -tol), the inertia (1, 1) a primal/multiplier pair has when nonsingular.
 /// Returns the inverse, the number of negative eigenvalues and whether it was perturbed.
-fn invert2(d: &B, tol: f64) -> (B, usize, bool) {
+fn invert2(d: &B, tol: impl FnOnce() -> f64) -> (B, usize, bool) {
     let (a, b, c) = (d[0], 0.5 * (d[1] + d[2]), d[3]);
     let det = a * c - b * b;
     if det.abs() > 1e-14 * (a * c).abs().max(b * b) {
@@ -1471,6 +1512,7 @@ fn invert2(d: &B, tol: f64) -> (B, usize, bool) {
         };
         return (inv, neg, false);
     }
+    let tol = tol();
     let mean = 0.5 * (a + c);
     let rad = (0.5 * (a - c)).hypot(b);
     let (mut l1, mut l2) = (mean + rad, mean - rad);
@@ -1590,8 +1632,9 @@ mod tests {
             let mut q = Kkt::new(a.nrows(), np, ri, ci).unwrap();
             p.sym = Some(p.analyse(&v).0);
             q.sym = Some(q.analyse(&v).0);
-            let sp = p.numeric(&v, false).unwrap();
-            let sq = q.numeric(&v, true).unwrap();
+            let vmax = max_abs_finite(&v).unwrap();
+            let sp = p.numeric(&v, vmax, false).unwrap();
+            let sq = q.numeric(&v, vmax, true).unwrap();
             assert_eq!(sp, sq);
             let bits = |k: &Kkt| {
                 k.lx.iter()
@@ -1713,21 +1756,35 @@ mod tests {
             );
             assert_eq!(s1.negative, s2.negative, "case {case}");
             // each block's scale (its largest entry, which sets its pivot tolerance) is the
-            // same in both orders
+            // same in both orders: the largest |value| among the triplets in its rows
             let scales = |k: &Kkt| {
-                let mut m: Vec<(u32, u64)> = k
-                    .sym
-                    .as_ref()
-                    .unwrap()
-                    .scal
-                    .iter()
-                    .zip(&k.work.scale)
-                    .map(|(sc, x)| (sc[0], x.to_bits()))
+                let s = k.sym.as_ref().unwrap();
+                let mut m: Vec<(u32, u64)> = (0..s.nb)
+                    .map(|b| (s.scal[b][0], block_scale(s, &v, b).to_bits()))
                     .collect();
                 m.sort_unstable();
                 m
             };
-            assert!(scales(&one) == scales(&two), "case {case}: row scales differ");
+            let brute: Vec<(u32, u64)> = {
+                let s = two.sym.as_ref().unwrap();
+                let mut m: Vec<(u32, u64)> = (0..s.nb)
+                    .map(|b| {
+                        let rows = s.scal[b];
+                        let mine = |r: u32| rows.contains(&r);
+                        let big = ri
+                            .iter()
+                            .zip(&ci)
+                            .zip(&v)
+                            .filter(|((r, c), _)| mine(**r) || mine(**c))
+                            .fold(0.0f64, |a, (_, x)| a.max(x.abs()));
+                        (rows[0], big.to_bits())
+                    })
+                    .collect();
+                m.sort_unstable();
+                m
+            };
+            assert!(scales(&one) == brute, "case {case}: block scales (one part) wrong");
+            assert!(scales(&two) == brute, "case {case}: block scales (split) wrong");
             assert_eq!((s1.perturbed, s2.perturbed), (0, 0), "case {case}");
             let rhs: Vec<f64> = (0..n).map(|i| (i as f64 * 0.61).cos()).collect();
             let mut x = rhs.clone();
@@ -1753,7 +1810,7 @@ mod tests {
                 let mut k = Kkt::new(n, np, ri.clone(), ci.clone()).unwrap();
                 k.level_sets = level_sets;
                 k.sym = Some(k.analyse(&v).0);
-                k.numeric(&v, avx).unwrap();
+                k.numeric(&v, max_abs_finite(&v).unwrap(), avx).unwrap();
                 let mut y = rhs.clone();
                 k.solve_with(&mut y, avx);
                 crate::par::enable(true);
@@ -1804,6 +1861,16 @@ mod tests {
         let st = k.factor(&[0.0, 0.0]).unwrap();
         assert_eq!((st.perturbed, st.negative), (2, 1));
         assert_eq!(k.factor(&[f64::NAN, 0.0]), Err(Failure::NotFinite));
+        assert_eq!(k.factor(&[0.0, f64::INFINITY]), Err(Failure::NotFinite));
         assert!(Kkt::new(2, 1, vec![2], vec![0]).is_err());
+        // a pivot's tolerance comes from its own rows' entries, not from the largest entry of
+        // the matrix: 1e-22 alone in its rows stands (1e-22 < 1e-12 * 1e3, the bound looked at
+        // first)
+        let mut k = Kkt::new(2, 2, vec![0, 1], vec![0, 1]).unwrap();
+        let st = k.factor(&[1e-22, 1e3]).unwrap();
+        assert_eq!((st.perturbed, st.negative), (0, 0));
+        let mut x = vec![1e-22, 1e3];
+        k.solve(&mut x);
+        assert_eq!(x, vec![1.0, 1.0]);
     }
 }
