@@ -808,20 +808,30 @@ avx_forms! {
             for &j in row {
                 z[j as usize - off] = [0.0; 4];
             }
-            let mut dk: B = [0.0; 4];
+            // the pivot block's own entries in four scalars (registers), not in an array that
+            // the block products below would load whole right after these single stores (a
+            // store-forwarding stall: 9% of this function's samples)
+            let (mut d0, mut d1, mut d2, mut d3) = (0.0, 0.0, 0.0, 0.0);
+            let mut diag = |p: u8, v: f64| match p {
+                0 => d0 += v,
+                1 => d1 += v,
+                2 => d2 += v,
+                _ => d3 += v,
+            };
             for a in &s.asm[s.asm_p[k]..s.asm_p[k + 1]] {
                 let v = vals[a.t as usize];
                 let j = a.j as usize;
                 if j == k {
-                    dk[a.pos as usize] += v;
+                    diag(a.pos, v);
                     if a.sym {
-                        let p = a.pos as usize;
-                        dk[(p % 2) * 2 + p / 2] += v;
+                        let p = a.pos;
+                        diag((p % 2) * 2 + p / 2, v);
                     }
                 } else {
                     z[j - off][a.pos as usize] += v;
                 }
             }
+            let mut dk: B = [d0, d1, d2, d3];
             for &j in row {
                 let j = j as usize;
                 let w = z[j - off];
@@ -1498,7 +1508,10 @@ unsafe fn column_update_avx(z: &mut [B], off: usize, li: &[u32], lx: &[B], w: &B
 /// max(|ac|, b^2)); then an eigenvalue below `tol` in magnitude is moved to `tol` (the larger to
 /// +tol, the smaller to -tol), the inertia (1, 1) a primal/multiplier pair has when nonsingular.
 /// Returns the inverse, the number of negative eigenvalues and whether it was perturbed.
+#[inline(always)]
 fn invert2(d: &B, tol: impl FnOnce() -> f64) -> (B, usize, bool) {
+    // inlined: returned through memory, the result cost a store-forwarding stall (12% of the
+    // factorization's samples); the rare singular case stays out of line
     let (a, b, c) = (d[0], 0.5 * (d[1] + d[2]), d[3]);
     let det = a * c - b * b;
     if det.abs() > 1e-14 * (a * c).abs().max(b * b) {
@@ -1512,7 +1525,13 @@ fn invert2(d: &B, tol: impl FnOnce() -> f64) -> (B, usize, bool) {
         };
         return (inv, neg, false);
     }
-    let tol = tol();
+    invert2_singular(a, b, c, tol())
+}
+
+/// [`invert2`] for a block singular against its entries: its eigenvalues below `tol` moved.
+#[cold]
+#[inline(never)]
+fn invert2_singular(a: f64, b: f64, c: f64, tol: f64) -> (B, usize, bool) {
     let mean = 0.5 * (a + c);
     let rad = (0.5 * (a - c)).hypot(b);
     let (mut l1, mut l2) = (mean + rad, mean - rad);
