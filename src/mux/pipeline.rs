@@ -208,6 +208,12 @@ fn solve_built(
         // need it (MPCC on 2 of 3 satellites, 20 s maneuver: 3617 iterations and 111 s without
         // it, 616 and 6 s with it)
         default("min_refinement_steps", OptValue::Int(0));
+        // and refine only a solve whose residual is above 1e-6 of its scale, not 1e-10 (Ipopt's
+        // default, made for solvers that pivot as they go): on the 25-run template sweep the
+        // same iterations and objectives in 24 runs (the fourth rigid-body template 33 -> 36
+        // relaxation iterations; at 1e-7 and 1e-8 it took 82 and 72), 13-25% fewer solves on
+        // the paper satellites, callgrind 1129 -> 1056 M instructions at h = 0.1
+        default("residual_ratio_max", OptValue::Num(1e-6));
         if ens.plants.len() <= MUMPS_SMALL_FLEET {
             // MUMPS unscaled (0) instead of its automatic choice (77): on degenerate
             // relaxations the automatic scaling leaves Ipopt correcting the inertia at nearly
