@@ -853,9 +853,10 @@ avx_forms! {
             };
             let (di, neg, pert) = if s.scal[k][1] == NONE {
                 let mut d = dk[0];
-                let small = if d.abs() < tol_max { Some(tol()) } else { None };
-                let pert = small.is_some_and(|t| d.abs() < t);
-                if let (true, Some(tol)) = (pert, small) {
+                // the tolerance this pivot falls below, if any
+                let below = (d.abs() < tol_max).then(tol).filter(|&t| d.abs() < t);
+                let pert = below.is_some();
+                if let Some(tol) = below {
                     // the sign its row calls for: + for a primal row, - for a multiplier row
                     d = if (s.scal[k][0] as usize) < n_primal { tol } else { -tol };
                 }
