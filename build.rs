@@ -19,6 +19,7 @@ fn main() {
     println!("cargo:rerun-if-changed=build.rs");
     println!("cargo::rustc-check-cfg=cfg(ipopt_static)");
     println!("cargo::rustc-check-cfg=cfg(ipopt_lazy)");
+    println!("cargo::rustc-check-cfg=cfg(ipopt_dense)");
     let lib = match pkg_config::Config::new()
         .atleast_version("3.11")
         .statik(true)
@@ -104,9 +105,19 @@ fn static_link_args(lib: &pkg_config::Library) -> Option<(Vec<String>, Option<La
         // Ipopt's broadcasting vector copy and axpy (src/ipopt/blas.rs)
         "-Wl,--wrap=_ZN5Ipopt11IpBlasDcopyEiPKdiPdi".to_string(),
         "-Wl,--wrap=_ZN5Ipopt11IpBlasDaxpyEidPKdiPdi".to_string(),
-        ipopt_a.display().to_string(),
-        stdcxx_a.display().to_string(),
     ];
+    match dense_override(lib, &ipopt_a, &cxx) {
+        Ok((archive, objects)) => {
+            println!("cargo:rustc-cfg=ipopt_dense");
+            args.extend(objects.iter().map(|o| o.display().to_string()));
+            args.push(archive.display().to_string());
+        }
+        Err(why) => {
+            println!("cargo:warning=Ipopt's own DenseVector loops kept: {why}");
+            args.push(ipopt_a.display().to_string());
+        }
+    }
+    args.push(stdcxx_a.display().to_string());
     let libs: Vec<&str> = lib.libs.iter().map(String::as_str).filter(|n| *n != "ipopt").collect();
     // Debian's list: lapack, dmumps_seq, gfortran, quadmath, blas, m, dl. The Fortran runtime
     // is needed by the Fortran libraries only; anything else keeps the plain link
@@ -193,4 +204,111 @@ fn shared(dirs: &[PathBuf], name: &str) -> Option<String> {
         }
     }
     None
+}
+
+/// The DenseVector methods csrc/dense_vector.cpp defines: Itanium C++ name (as in Ipopt's
+/// `IpDenseVector.o`) and the name Ipopt's own code keeps for the unit test that compares the
+/// two (`muxocp_ipopt_` + it).
+const DENSE_METHODS: [(&str, &str); 5] = [
+    (
+        "_ZN5Ipopt11DenseVector17AddTwoVectorsImplEdRKNS_6VectorEdS3_d",
+        "AddTwoVectorsImpl",
+    ),
+    (
+        "_ZNK5Ipopt11DenseVector15FracToBoundImplERKNS_6VectorEd",
+        "FracToBoundImpl",
+    ),
+    ("_ZNK5Ipopt11DenseVector7MinImplEv", "MinImpl"),
+    (
+        "_ZN5Ipopt11DenseVector23ElementWiseMultiplyImplERKNS_6VectorE",
+        "ElementWiseMultiplyImpl",
+    ),
+    (
+        "_ZN5Ipopt11DenseVector21ElementWiseDivideImplERKNS_6VectorE",
+        "ElementWiseDivideImpl",
+    ),
+];
+
+/// The archive member that defines [`DENSE_METHODS`].
+const DENSE_MEMBER: &str = "IpDenseVector.o";
+
+/// A copy of `libipopt.a` whose `IpDenseVector.o` has [`DENSE_METHODS`] weak (each also under
+/// its `muxocp_ipopt_` name), and the compiled csrc/dense_vector.cpp, whose strong definitions
+/// the linker then takes (the class's virtual table names them). Err (and Ipopt's own loops
+/// are linked) when the member is not there once with each method defined once in it, a tool
+/// (ar, objdump, objcopy) is missing or the C++ file does not compile against the installed
+/// headers. `MUXOCP_NO_DENSE=1` keeps Ipopt's own.
+fn dense_override(
+    lib: &pkg_config::Library,
+    ipopt_a: &std::path::Path,
+    cxx: &str,
+) -> Result<(PathBuf, Vec<PathBuf>), String> {
+    use std::process::Command;
+    println!("cargo:rerun-if-changed=csrc/dense_vector.cpp");
+    println!("cargo:rerun-if-env-changed=MUXOCP_NO_DENSE");
+    if std::env::var_os("MUXOCP_NO_DENSE").is_some_and(|v| v == "1") {
+        return Err("MUXOCP_NO_DENSE=1".into());
+    }
+    let run = |cmd: &mut Command| -> Result<String, String> {
+        let what = format!("{cmd:?}");
+        let out = cmd.output().map_err(|e| format!("{what}: {e}"))?;
+        if !out.status.success() {
+            return Err(format!("{what}: {}", String::from_utf8_lossy(&out.stderr).trim()));
+        }
+        Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+    };
+    let dir = PathBuf::from(std::env::var("OUT_DIR").map_err(|e| e.to_string())?).join("ipopt_dense");
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let copy = dir.join("libipopt.a");
+    std::fs::copy(ipopt_a, &copy).map_err(|e| format!("copying {}: {e}", ipopt_a.display()))?;
+    let members = run(Command::new("ar").arg("t").arg(&copy))?;
+    if members.lines().filter(|l| *l == DENSE_MEMBER).count() != 1 {
+        return Err(format!("{} has no single {DENSE_MEMBER}", ipopt_a.display()));
+    }
+    run(Command::new("ar")
+        .arg("x")
+        .arg(&copy)
+        .arg(DENSE_MEMBER)
+        .current_dir(&dir))?;
+    let member = dir.join(DENSE_MEMBER);
+    // objdump -t: "VALUE g     F SECTION  SIZE NAME" for a global function
+    let table = run(Command::new("objdump").arg("-t").arg(&member))?;
+    let mut objcopy = Command::new("objcopy");
+    for (m, short) in DENSE_METHODS {
+        let defs: Vec<(&str, &str)> = table
+            .lines()
+            .filter_map(|l| match l.split_whitespace().collect::<Vec<_>>()[..] {
+                [value, "g", "F", section, _, name] if name == m => Some((value, section)),
+                _ => None,
+            })
+            .collect();
+        let [(value, section)] = defs[..] else {
+            return Err(format!("{DENSE_MEMBER} defines {m} {} times, not once", defs.len()));
+        };
+        objcopy.arg(format!("--weaken-symbol={m}")).arg(format!(
+            "--add-symbol=muxocp_ipopt_{short}={section}:0x{value},global,function"
+        ));
+    }
+    run(objcopy.arg(&member))?;
+    run(Command::new("ar").arg("rs").arg(&copy).arg(&member))?;
+    let mut build = cc::Build::new();
+    build
+        .cpp(true)
+        .compiler(cxx)
+        .file("csrc/dense_vector.cpp")
+        .opt_level(3)
+        .flag("-ffp-contract=off")
+        .cargo_metadata(false)
+        .warnings(true);
+    for d in &lib.include_paths {
+        // Ipopt's headers as system headers: their unused parameters are not ours to warn of
+        build.flag("-isystem").flag(d.display().to_string());
+    }
+    for (k, v) in &lib.defines {
+        build.define(k, v.as_deref());
+    }
+    let objects = build
+        .try_compile_intermediates()
+        .map_err(|e| format!("compiling csrc/dense_vector.cpp: {e}"))?;
+    Ok((copy, objects))
 }

@@ -6,6 +6,7 @@
 pub mod blas;
 #[cfg(ipopt_static)]
 pub mod clock;
+pub mod dense;
 #[cfg(ipopt_lazy)]
 pub mod lazy;
 pub mod ma27;
