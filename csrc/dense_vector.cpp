@@ -6,6 +6,8 @@
 // -ffp-contract=off: a multiply and an add stay two roundings, as in Debian's build.
 #include "IpDenseVector.hpp"
 
+#include <atomic>
+
 namespace {
 
 using Ipopt::Index;
@@ -48,13 +50,13 @@ void two_base(Index n, Number a, const Number* v1, Number b, const Number* v2, N
    two_body<A, B, C>(n, a, v1, b, v2, c, y);
 }
 
-// The baseline forms even on an AVX CPU (the unit test runs both)
-bool baseline_only = false;
+// Whether to run the AVX forms: set by mux-ocp (src/ipopt/dense.rs) from its own CPU check
+// before Ipopt runs; the baseline forms until then
+std::atomic<bool> use_avx(false);
 
 bool avx()
 {
-   static const bool has = __builtin_cpu_supports("avx");
-   return has && !baseline_only;
+   return use_avx.load(std::memory_order_relaxed);
 }
 
 template <bool A, bool B, bool C>
@@ -298,7 +300,16 @@ void DenseVector::ElementWiseDivideImpl(const Vector& x)
 #include <cstring>
 #include <vector>
 
-extern "C" int muxocp_dense_vector_selftest(char* msg, int len);
+extern "C" {
+void muxocp_dense_vector_use_avx(int on);
+int muxocp_dense_vector_selftest(int cpu_avx, char* msg, int len);
+}
+
+// AVX forms on (the CPU has AVX) or off
+void muxocp_dense_vector_use_avx(int on)
+{
+   use_avx.store(on != 0, std::memory_order_relaxed);
+}
 
 
 namespace {
@@ -373,15 +384,18 @@ int compare_all(char* msg, int len, int earlier, const char* form);
 }  // namespace
 
 // The number of results of the five methods here that differ from Ipopt's own (every size,
-// coefficient and homogeneity tried), the first described in msg.
-int muxocp_dense_vector_selftest(char* msg, int len)
+// coefficient and homogeneity tried, in the baseline forms and, if cpu_avx, the AVX forms), the
+// first described in msg.
+int muxocp_dense_vector_selftest(int cpu_avx, char* msg, int len)
 {
+   const bool was = avx();
    int bad = 0;
-   for (bool base : {false, true}) {
-      baseline_only = base;
-      bad += compare_all(msg, len, bad, base ? "baseline" : (avx() ? "AVX" : "baseline"));
+   for (bool on : {false, true}) {
+      if (on && !cpu_avx) continue;
+      use_avx.store(on);
+      bad += compare_all(msg, len, bad, on ? "AVX" : "baseline");
    }
-   baseline_only = false;
+   use_avx.store(was);
    return bad;
 }
 

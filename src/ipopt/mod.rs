@@ -687,6 +687,7 @@ pub fn solve(
 ) -> Result<Solution, SetupError> {
     let n = nlp.n();
     let m = nlp.m();
+    dense::init();
     let prob = create_problem(nlp)?;
     if prob.is_null() {
         return Err(SetupError::Create);
