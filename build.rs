@@ -245,6 +245,8 @@ fn dense_override(
 ) -> Result<(PathBuf, Vec<PathBuf>), String> {
     use std::process::Command;
     println!("cargo:rerun-if-changed=csrc/dense_vector.cpp");
+    // a new libipopt.a (a Debian update) needs a new copy
+    println!("cargo:rerun-if-changed={}", ipopt_a.display());
     println!("cargo:rerun-if-env-changed=MUXOCP_NO_DENSE");
     if std::env::var_os("MUXOCP_NO_DENSE").is_some_and(|v| v == "1") {
         return Err("MUXOCP_NO_DENSE=1".into());
