@@ -516,6 +516,9 @@ pub struct ElementNlp {
     hess_cols: Vec<usize>,
     /// Jacobian values of the constant columns (computed at the first evaluation).
     jac_const: Option<Vec<f64>>,
+    /// The physical point x_i scale_i of the callback being evaluated (see
+    /// [`ElementNlp::physical`]), kept between callbacks for its allocation.
+    xs: Vec<f64>,
     /// Use the models' closed-form state derivatives where they have them (default); false
     /// takes dual numbers everywhere (the tests compare the two).
     pub closed_form: bool,
@@ -876,6 +879,7 @@ impl Builder {
             hess_rows: hr,
             hess_cols: hc,
             jac_const: None,
+            xs: Vec::new(),
             closed_form: true,
             on_iter: None,
             convexify_on_inertia: false,
@@ -902,8 +906,8 @@ impl ElementNlp {
         }
     }
 
-    /// The constant Jacobian columns at `x` into `c` (zeros elsewhere), kept for the next
-    /// evaluations when finite (a NaN start is evaluated again).
+    /// The constant Jacobian columns at the physical point `x` into `c` (zeros elsewhere), kept
+    /// for the next evaluations when finite (a NaN start is evaluated again).
     fn constant_columns(&mut self, x: &[f64], c: &mut [f64]) {
         c.fill(0.0);
         self.jac_columns(x, c, false);
@@ -928,12 +932,22 @@ impl ElementNlp {
     fn evars(&self, e: &Element) -> &[u32] {
         &self.vars[e.v0 as usize..e.v0 as usize + e.nv as usize]
     }
-    /// Physical local values of element `e` at scaled x into `y`; returns how many.
-    fn local(&self, e: &Element, x: &[f64], y: &mut [f64]) -> usize {
+    /// Physical local values of element `e` at the physical point `xs` into `y`; returns how
+    /// many.
+    fn local(&self, e: &Element, xs: &[f64], y: &mut [f64]) -> usize {
         for (k, &v) in self.evars(e).iter().enumerate() {
-            y[k] = x[v as usize] * self.scale[v as usize];
+            y[k] = xs[v as usize];
         }
         e.nv as usize
+    }
+    /// The physical point x_i scale_i of Ipopt's scaled x, taken out of `self.xs` (put it back
+    /// after the callback): each variable scaled once per callback, not once per element that
+    /// reads it (the same product, so the same bits).
+    fn physical(&mut self, x: &[f64]) -> Vec<f64> {
+        let mut xs = std::mem::take(&mut self.xs);
+        xs.clear();
+        xs.extend(x.iter().zip(&self.scale).map(|(a, s)| a * s));
+        xs
     }
     /// Physical objective (unscaled) at physical point x.
     pub fn objective_physical(&self, xp: &[f64]) -> f64 {
@@ -954,7 +968,7 @@ impl ElementNlp {
         }
     }
     /// Adds the Jacobian columns of the nonlinear local variables (`nonlinear`) or of the
-    /// others (constant columns) at scaled x to `v`.
+    /// others (constant columns) at the physical point x to `v`.
     fn jac_columns(&self, x: &[f64], v: &mut [f64], nonlinear: bool) {
         let (vp, len) = (v.as_mut_ptr(), v.len());
         let sink = |shared| Sink { v: vp, len, shared };
@@ -980,6 +994,9 @@ impl ElementNlp {
         for e in els.iter().filter(|e| !e.objective) {
             let nv = e.nv as usize;
             let jvars = &self.jvars[e.j0 as usize..e.j0 as usize + e.nj as usize];
+            if nonlinear && self.closed_dynamics_columns(e, jvars, x, &mut y, &mut jx, v) {
+                continue;
+            }
             let nc = if nonlinear {
                 for (c, &k) in cols.iter_mut().zip(jvars) {
                     *c = k as usize;
@@ -1089,9 +1106,204 @@ impl ElementNlp {
             }
         }
     }
+    /// The nonlinear Jacobian columns of a dynamics element when the closed forms cover all of
+    /// them (the states through [`Model::state_jacobian`], a relaxed control's v and w through
+    /// B), in one pass over them: the same values as the general path of
+    /// [`ElementNlp::jac_columns_in`], without its column lists. False (nothing added) when
+    /// they do not.
+    fn closed_dynamics_columns(
+        &self,
+        e: &Element,
+        jvars: &[u8],
+        x: &[f64],
+        y: &mut [f64; MAXV],
+        jx: &mut [f64; MAXR * MAXR],
+        v: &mut Sink,
+    ) -> bool {
+        let (true, Kind::Dynamics { plant, ctrl }) = (self.closed_form, self.kind(e)) else {
+            return false;
+        };
+        let md = &self.models[*plant];
+        let (nx, nu) = (md.nx(), md.nu());
+        let b = match ctrl {
+            CtrlMap::Relaxed => self.input_b[*plant].as_deref(),
+            _ => None,
+        };
+        let covered = |k: usize| k < nx || (b.is_some() && k <= nx + nu);
+        if !jvars.iter().all(|&k| covered(k as usize)) {
+            return false;
+        }
+        self.local(e, x, y);
+        if !md.state_jacobian(self.h, &y[..nx], jx) {
+            return false;
+        }
+        let nv = e.nv as usize;
+        let ev = self.evars(e);
+        let rs = &self.row_scale[e.row0..e.row0 + nx];
+        let js = &self.jslot[e.js0 as usize..e.js0 as usize + nx * nv];
+        let w = y[nx + nu];
+        for &k in jvars {
+            let k = k as usize;
+            let sk = self.scale[ev[k] as usize];
+            for r in 0..nx {
+                let s = js[r * nv + k];
+                if s == NO_SLOT {
+                    continue;
+                }
+                let d = match b {
+                    _ if k < nx => {
+                        v.add(s as usize, -(jx[r * nx + k] * sk * rs[r]));
+                        continue;
+                    }
+                    // u = w v enters as B u: d/dv_j = B_j w, d/dw = B v
+                    Some(bm) if k < nx + nu => bm[r * nu + (k - nx)] * w,
+                    Some(bm) => (0..nu).map(|j| bm[r * nu + j] * y[nx + j]).sum(),
+                    None => unreachable!("covered: a control column only with B"),
+                };
+                v.add(s as usize, -(d * sk * rs[r]));
+            }
+        }
+        true
+    }
     /// Jacobian in triplets (rows, cols) and gradient, at scaled x.
     pub fn jac_triplets(&self) -> (&[usize], &[usize]) {
         (&self.jac_rows, &self.jac_cols)
+    }
+}
+
+impl ElementNlp {
+    // The callbacks at the physical point xs (x_i scale_i of Ipopt's x, see
+    // [`ElementNlp::physical`]).
+
+    fn f_at(&mut self, x: &[f64]) -> f64 {
+        let mut s = 0.0;
+        let mut y = [0.0; MAXV];
+        let mut out = [0.0; MAXR];
+        for e in self.elements.iter().filter(|e| e.objective) {
+            let nv = self.local(e, x, &mut y);
+            self.kind(e).eval(&self.models, self.h, &y[..nv], &mut out);
+            s += out[0];
+        }
+        s * self.obj_scale
+    }
+    fn grad_f_at(&mut self, x: &[f64], g: &mut [f64]) {
+        g.iter_mut().for_each(|v| *v = 0.0);
+        let mut y = [0.0; MAXV];
+        let mut yd = [Dual64::from_re(0.0); MAXV];
+        let mut out = [Dual64::from_re(0.0); MAXR];
+        let mut dy = [0.0; MAXV];
+        for e in self.elements.iter().filter(|e| e.objective) {
+            let nv = self.local(e, x, &mut y);
+            let (kind, ev) = (self.kind(e), self.evars(e));
+            if self.closed_form && closed_gradient(kind, &y[..nv], &mut dy) {
+                // dy[k] is the derivative in physical units
+                for (k, &gv) in ev.iter().enumerate() {
+                    g[gv as usize] += dy[k] * self.scale[gv as usize] * self.obj_scale;
+                }
+                continue;
+            }
+            for j in 0..nv {
+                yd[j] = Dual64::from_re(y[j]);
+            }
+            for (k, &gv) in ev.iter().enumerate() {
+                yd[k].eps = self.scale[gv as usize];
+                kind.eval(&self.models, self.h, &yd[..nv], &mut out);
+                yd[k].eps = 0.0;
+                g[gv as usize] += out[0].eps * self.obj_scale;
+            }
+        }
+    }
+    fn g_at(&mut self, x: &[f64], g: &mut [f64]) {
+        self.ensure_halves();
+        let (gp, len) = (g.as_mut_ptr(), g.len());
+        let this = &*self;
+        match &this.halves {
+            Some(h) => {
+                let (a, b) = this.elements.split_at(h.m);
+                let (mut s0, mut s1) = (
+                    Sink {
+                        v: gp,
+                        len,
+                        shared: None,
+                    },
+                    Sink {
+                        v: gp,
+                        len,
+                        shared: None,
+                    },
+                );
+                crate::par::join(|| this.g_in(a, x, &mut s0), || this.g_in(b, x, &mut s1));
+            }
+            None => this.g_in(
+                &this.elements,
+                x,
+                &mut Sink {
+                    v: gp,
+                    len,
+                    shared: None,
+                },
+            ),
+        }
+    }
+    fn jac_values_at(&mut self, x: &[f64], v: &mut [f64]) {
+        // Columns of variables that enter linearly are constant (a dynamics row
+        // x_{t+1,r} - f_r in x_{t+1}, controls through a constant input matrix, sums):
+        // evaluated once, copied afterwards; only the nonlinear columns get dual passes.
+        self.ensure_halves();
+        if let (Some(c), Some(Halves { m, jcut: Some(cut), .. })) = (&self.jac_const, &self.halves) {
+            // each half copies its own constant columns, then adds its nonlinear ones
+            let (vp, len) = (v.as_mut_ptr(), v.len());
+            let (a, b) = self.elements.split_at(*m);
+            let half = |els: &[Element], r: std::ops::Range<usize>, mut sink: Sink| {
+                assert!(r.end <= sink.len && c.len() == sink.len);
+                // SAFETY: in bounds; the two ranges are disjoint and only this half writes
+                // its slots (the Halves invariant)
+                unsafe { std::ptr::copy_nonoverlapping(c.as_ptr().add(r.start), sink.v.add(r.start), r.len()) };
+                self.jac_columns_in(els, x, &mut sink, true);
+            };
+            let (s0, s1) = (
+                Sink {
+                    v: vp,
+                    len,
+                    shared: None,
+                },
+                Sink {
+                    v: vp,
+                    len,
+                    shared: None,
+                },
+            );
+            crate::par::join(|| half(a, 0..*cut, s0), || half(b, *cut..len, s1));
+            return;
+        }
+        match &self.jac_const {
+            Some(c) => v.copy_from_slice(c),
+            None => self.constant_columns(x, v),
+        }
+        self.jac_columns(x, v, true);
+    }
+    fn hess_values_at(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
+        v.iter_mut().for_each(|a| *a = 0.0);
+        self.ensure_halves();
+        let (vp, len) = (v.as_mut_ptr(), v.len());
+        let sink = |shared| Sink { v: vp, len, shared };
+        let this = &*self;
+        match &this.halves {
+            Some(h) => {
+                let (a, b) = this.elements.split_at(h.m);
+                let mut later = Vec::new();
+                let (mut s0, mut s1) = (sink(None), sink(Some((&h.shared[..], &mut later))));
+                crate::par::join(
+                    || this.hess_in(a, x, sigma, lambda, &mut s0),
+                    || this.hess_in(b, x, sigma, lambda, &mut s1),
+                );
+                // the second half's terms on shared slots, in its order, after the first's
+                for (slot, d) in later {
+                    v[slot as usize] += d;
+                }
+            }
+            None => this.hess_in(&this.elements, x, sigma, lambda, &mut sink(None)),
+        }
     }
 }
 
@@ -1132,134 +1344,30 @@ impl ipopt::Nlp for ElementNlp {
         self.hess_rows.len()
     }
     fn f(&mut self, x: &[f64]) -> f64 {
-        let mut s = 0.0;
-        let mut y = [0.0; MAXV];
-        let mut out = [0.0; MAXR];
-        for e in self.elements.iter().filter(|e| e.objective) {
-            let nv = self.local(e, x, &mut y);
-            self.kind(e).eval(&self.models, self.h, &y[..nv], &mut out);
-            s += out[0];
-        }
-        s * self.obj_scale
+        let xs = self.physical(x);
+        let r = self.f_at(&xs);
+        self.xs = xs;
+        r
     }
     fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
-        g.iter_mut().for_each(|v| *v = 0.0);
-        let mut y = [0.0; MAXV];
-        let mut yd = [Dual64::from_re(0.0); MAXV];
-        let mut out = [Dual64::from_re(0.0); MAXR];
-        let mut dy = [0.0; MAXV];
-        for e in self.elements.iter().filter(|e| e.objective) {
-            let nv = self.local(e, x, &mut y);
-            let (kind, ev) = (self.kind(e), self.evars(e));
-            if self.closed_form && closed_gradient(kind, &y[..nv], &mut dy) {
-                // dy[k] is the derivative in physical units
-                for (k, &gv) in ev.iter().enumerate() {
-                    g[gv as usize] += dy[k] * self.scale[gv as usize] * self.obj_scale;
-                }
-                continue;
-            }
-            for j in 0..nv {
-                yd[j] = Dual64::from_re(y[j]);
-            }
-            for (k, &gv) in ev.iter().enumerate() {
-                yd[k].eps = self.scale[gv as usize];
-                kind.eval(&self.models, self.h, &yd[..nv], &mut out);
-                yd[k].eps = 0.0;
-                g[gv as usize] += out[0].eps * self.obj_scale;
-            }
-        }
+        let xs = self.physical(x);
+        self.grad_f_at(&xs, g);
+        self.xs = xs;
     }
     fn g(&mut self, x: &[f64], g: &mut [f64]) {
-        self.ensure_halves();
-        let (gp, len) = (g.as_mut_ptr(), g.len());
-        let this = &*self;
-        match &this.halves {
-            Some(h) => {
-                let (a, b) = this.elements.split_at(h.m);
-                let (mut s0, mut s1) = (
-                    Sink {
-                        v: gp,
-                        len,
-                        shared: None,
-                    },
-                    Sink {
-                        v: gp,
-                        len,
-                        shared: None,
-                    },
-                );
-                crate::par::join(|| this.g_in(a, x, &mut s0), || this.g_in(b, x, &mut s1));
-            }
-            None => this.g_in(
-                &this.elements,
-                x,
-                &mut Sink {
-                    v: gp,
-                    len,
-                    shared: None,
-                },
-            ),
-        }
+        let xs = self.physical(x);
+        self.g_at(&xs, g);
+        self.xs = xs;
     }
     fn jac_values(&mut self, x: &[f64], v: &mut [f64]) {
-        // Columns of variables that enter linearly are constant (a dynamics row
-        // x_{t+1,r} - f_r in x_{t+1}, controls through a constant input matrix, sums):
-        // evaluated once, copied afterwards; only the nonlinear columns get dual passes.
-        self.ensure_halves();
-        if let (Some(c), Some(Halves { m, jcut: Some(cut), .. })) = (&self.jac_const, &self.halves) {
-            // each half copies its own constant columns, then adds its nonlinear ones
-            let (vp, len) = (v.as_mut_ptr(), v.len());
-            let (a, b) = self.elements.split_at(*m);
-            let half = |els: &[Element], r: std::ops::Range<usize>, mut sink: Sink| {
-                assert!(r.end <= sink.len && c.len() == sink.len);
-                // SAFETY: in bounds; the two ranges are disjoint and only this half writes
-                // its slots (the Halves invariant)
-                unsafe { std::ptr::copy_nonoverlapping(c.as_ptr().add(r.start), sink.v.add(r.start), r.len()) };
-                self.jac_columns_in(els, x, &mut sink, true);
-            };
-            let (s0, s1) = (
-                Sink {
-                    v: vp,
-                    len,
-                    shared: None,
-                },
-                Sink {
-                    v: vp,
-                    len,
-                    shared: None,
-                },
-            );
-            crate::par::join(|| half(a, 0..*cut, s0), || half(b, *cut..len, s1));
-            return;
-        }
-        match &self.jac_const {
-            Some(c) => v.copy_from_slice(c),
-            None => self.constant_columns(x, v),
-        }
-        self.jac_columns(x, v, true);
+        let xs = self.physical(x);
+        self.jac_values_at(&xs, v);
+        self.xs = xs;
     }
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
-        v.iter_mut().for_each(|a| *a = 0.0);
-        self.ensure_halves();
-        let (vp, len) = (v.as_mut_ptr(), v.len());
-        let sink = |shared| Sink { v: vp, len, shared };
-        let this = &*self;
-        match &this.halves {
-            Some(h) => {
-                let (a, b) = this.elements.split_at(h.m);
-                let mut later = Vec::new();
-                let (mut s0, mut s1) = (sink(None), sink(Some((&h.shared[..], &mut later))));
-                crate::par::join(
-                    || this.hess_in(a, x, sigma, lambda, &mut s0),
-                    || this.hess_in(b, x, sigma, lambda, &mut s1),
-                );
-                // the second half's terms on shared slots, in its order, after the first's
-                for (slot, d) in later {
-                    v[slot as usize] += d;
-                }
-            }
-            None => this.hess_in(&this.elements, x, sigma, lambda, &mut sink(None)),
-        }
+        let xs = self.physical(x);
+        self.hess_values_at(&xs, sigma, lambda, v);
+        self.xs = xs;
     }
     fn intermediate(&mut self, info: &ipopt::IterInfo) -> bool {
         if self.convexify_on_inertia && self.convexified_at.is_none() && info.regularization > 0.0 {
