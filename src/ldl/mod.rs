@@ -369,7 +369,9 @@ impl Kkt {
         // order (on the shipped scenarios the factors, and so the results, are the same bits).
         // Schedule analysis at h = 0.1 (20 interleaved runs, medians) 2.56 -> 2.30 ms, fleet of
         // four 4.70 -> 4.53 ms
-        let groups = (nb >= SPLIT_MIN_BLOCKS).then(|| component_groups(&ap, &ai)).flatten();
+        // the components, for both orders below (a graph of pieces, or one chain's level sets)
+        let comps = (nb >= SPLIT_MIN_BLOCKS).then(|| components(&ap, &ai));
+        let groups = comps.as_ref().and_then(Components::groups);
         let try_nd = groups.is_none() && self.split && self.level_sets != Some(false) && nb >= SPLIT_MIN_BLOCKS;
         let whole = || match amd::order(nb, &ap, &ai, &amd::Control::default()) {
             Ok((p, pi, _)) => (p, pi),
@@ -397,10 +399,9 @@ impl Kkt {
                     (perm, pinv, parent, lnz, cost)
                 },
                 || {
-                    let (order, cut) = if try_nd {
-                        level_set_order(&ap, &ai)?
-                    } else {
-                        return None;
+                    let (order, cut) = match (&comps, try_nd) {
+                        (Some(c), true) => level_set_order(&ap, &ai, c)?,
+                        _ => return None,
                     };
                     let pinv = inverse(&order);
                     let (parent, lnz, cost) = etree(&ap, &ai, &order, &pinv);
@@ -1300,11 +1301,14 @@ fn amd_with_clique(ap: &[usize], ai: &[usize], part: &[usize], sep: &[usize]) ->
     Some(sub.into_iter().filter(|&i| i < nr).map(|i| part[i]).collect())
 }
 
-/// The blocks of a graph whose largest connected component holds less than 90% of them, in
-/// two groups of whole components of about equal size (the largest components first, each to
-/// the smaller group; each group in increasing block order), or None for a graph that is one
-/// piece (or nearly).
-fn component_groups(ap: &[usize], ai: &[usize]) -> Option<(Vec<usize>, Vec<usize>)> {
+/// The connected components of a graph: each block's component (numbered in the order of
+/// their lowest blocks) and each component's size.
+struct Components {
+    comp: Vec<u32>,
+    sizes: Vec<usize>,
+}
+
+fn components(ap: &[usize], ai: &[usize]) -> Components {
     let nb = ap.len() - 1;
     let mut comp = vec![NONE; nb];
     let mut sizes: Vec<usize> = Vec::new();
@@ -1328,24 +1332,46 @@ fn component_groups(ap: &[usize], ai: &[usize]) -> Option<(Vec<usize>, Vec<usize
         }
         sizes.push(size);
     }
-    let largest = sizes.iter().copied().max().unwrap_or(0);
-    if sizes.len() < 2 || largest * 10 >= nb * 9 {
-        return None;
-    }
-    let mut by_size: Vec<usize> = (0..sizes.len()).collect();
-    by_size.sort_by_key(|&c| std::cmp::Reverse(sizes[c]));
-    let mut in_b = vec![false; sizes.len()];
-    let (mut na, mut nbb) = (0, 0);
-    for c in by_size {
-        if na <= nbb {
-            na += sizes[c];
-        } else {
-            nbb += sizes[c];
-            in_b[c] = true;
+    Components { comp, sizes }
+}
+
+impl Components {
+    /// The largest component (the first of equal ones): its lowest block and its size.
+    fn largest(&self) -> (usize, usize) {
+        let mut best = 0;
+        for (c, &n) in self.sizes.iter().enumerate() {
+            if n > self.sizes[best] {
+                best = c;
+            }
         }
+        let first = self.comp.iter().position(|&c| c as usize == best).unwrap_or(0);
+        (first, self.sizes.get(best).copied().unwrap_or(0))
     }
-    let (gb, ga): (Vec<usize>, Vec<usize>) = (0..nb).partition(|&v| in_b[comp[v] as usize]);
-    (!ga.is_empty() && !gb.is_empty()).then_some((ga, gb))
+
+    /// The blocks in two groups of whole components of about equal size (the largest components
+    /// first, each to the smaller group; each group in increasing block order), when the largest
+    /// component holds less than 90% of them; None for a graph that is one piece (or nearly).
+    fn groups(&self) -> Option<(Vec<usize>, Vec<usize>)> {
+        let (nb, sizes) = (self.comp.len(), &self.sizes);
+        let largest = sizes.iter().copied().max().unwrap_or(0);
+        if sizes.len() < 2 || largest * 10 >= nb * 9 {
+            return None;
+        }
+        let mut by_size: Vec<usize> = (0..sizes.len()).collect();
+        by_size.sort_by_key(|&c| std::cmp::Reverse(sizes[c]));
+        let mut in_b = vec![false; sizes.len()];
+        let (mut na, mut nbb) = (0, 0);
+        for c in by_size {
+            if na <= nbb {
+                na += sizes[c];
+            } else {
+                nbb += sizes[c];
+                in_b[c] = true;
+            }
+        }
+        let (gb, ga): (Vec<usize>, Vec<usize>) = (0..nb).partition(|&v| in_b[self.comp[v] as usize]);
+        (!ga.is_empty() && !gb.is_empty()).then_some((ga, gb))
+    }
 }
 
 /// Nested dissection by level sets: breadth-first levels from a pseudo-peripheral block of the
@@ -1354,7 +1380,7 @@ fn component_groups(ap: &[usize], ai: &[usize]) -> Option<(Vec<usize>, Vec<usize
 /// with no off-diagonal entry, say) join the smaller side. None when the largest component has
 /// less than 90% of the blocks (decoupled plants: `order_for_two` packs their subtrees) or the
 /// levels are too few.
-fn level_set_order(ap: &[usize], ai: &[usize]) -> Option<(Vec<usize>, [usize; 2])> {
+fn level_set_order(ap: &[usize], ai: &[usize], comps: &Components) -> Option<(Vec<usize>, [usize; 2])> {
     let nb = ap.len() - 1;
     let mut level = vec![NONE; nb];
     let mut queue: Vec<usize> = Vec::with_capacity(nb);
@@ -1375,21 +1401,11 @@ fn level_set_order(ap: &[usize], ai: &[usize]) -> Option<(Vec<usize>, [usize; 2]
             }
         }
     };
-    // the largest component (each block's first visit labels it)
-    let (mut best, mut best_len) = (0, 0);
-    for v in 0..nb {
-        if level[v] == NONE {
-            bfs(v, &mut level, &mut queue);
-            if queue.len() > best_len {
-                (best, best_len) = (v, queue.len());
-            }
-        }
-    }
+    let (best, best_len) = comps.largest();
     if best_len * 10 < nb * 9 {
         return None;
     }
-    // its farthest block from `best`, then levels from there
-    level.iter_mut().for_each(|l| *l = NONE);
+    // the largest component's farthest block from `best`, then levels from there
     bfs(best, &mut level, &mut queue);
     let far = *queue.last()?;
     level.iter_mut().for_each(|l| *l = NONE);
@@ -1737,13 +1753,13 @@ mod tests {
             ai.extend(a.iter().copied());
             ap.push(ai.len());
         }
-        let (ga, gb) = component_groups(&ap, &ai).expect("five pieces");
+        let (ga, gb) = components(&ap, &ai).groups().expect("five pieces");
         // largest first, each to the smaller group: 5 | 4, 3 -> 5 + 2 + 1 = 8 against 4 + 3 = 7
         assert_eq!(ga, vec![0, 1, 2, 3, 4, 12, 13, 14]);
         assert_eq!(gb, vec![5, 6, 7, 8, 9, 10, 11]);
         // one piece (or 90% in one): no groups
         let (ap1, ai1): (Vec<usize>, Vec<usize>) = (vec![0, 1, 3, 5, 7, 8], vec![1, 0, 2, 1, 3, 2, 4, 3]);
-        assert!(component_groups(&ap1, &ai1).is_none());
+        assert!(components(&ap1, &ai1).groups().is_none());
     }
 
     #[test]
