@@ -198,6 +198,17 @@ pub fn z_map<T: Scalar>(u: &[T], nus: &[usize], m: usize) -> [T; 2] {
 }
 
 /// Keep the entries of `cols` that pass `keep`, in order, at its front; returns how many.
+/// Row r of d(B u)/dk for a relaxed control u = w v (B nx x nu, row-major; the element's local
+/// values y hold x, v, w in that order): B_k w for a v column k, B v for the w column k.
+#[inline(always)]
+fn relaxed_input_derivative(bm: &[f64], (nx, nu): (usize, usize), y: &[f64], r: usize, k: usize) -> f64 {
+    if k < nx + nu {
+        bm[r * nu + (k - nx)] * y[nx + nu]
+    } else {
+        (0..nu).map(|j| bm[r * nu + j] * y[nx + j]).sum()
+    }
+}
+
 fn retain(cols: &mut [usize], keep: impl Fn(usize) -> bool) -> usize {
     let mut kept = 0;
     for i in 0..cols.len() {
@@ -1053,15 +1064,10 @@ impl ElementNlp {
                 // d(x_{t+1} - f)/dv_k = -B_k w and d/dw = -B v
                 let md = &self.models[*plant];
                 let (nx, nu) = (md.nx(), md.nu());
-                let w = y[nx + nu];
                 for &k in cols[..nc].iter().filter(|&&k| (nx..=nx + nu).contains(&k)) {
                     let sk = self.scale[ev[k] as usize];
                     for r in 0..nx {
-                        let d = if k < nx + nu {
-                            bm[r * nu + (k - nx)] * w
-                        } else {
-                            (0..nu).map(|j| bm[r * nu + j] * y[nx + j]).sum()
-                        };
+                        let d = relaxed_input_derivative(bm, (nx, nu), &y[..nv], r, k);
                         add(r, k, -(d * sk * rs[r]));
                     }
                 }
@@ -1141,7 +1147,6 @@ impl ElementNlp {
         let ev = self.evars(e);
         let rs = &self.row_scale[e.row0..e.row0 + nx];
         let js = &self.jslot[e.js0 as usize..e.js0 as usize + nx * nv];
-        let w = y[nx + nu];
         for &k in jvars {
             let k = k as usize;
             let sk = self.scale[ev[k] as usize];
@@ -1155,9 +1160,7 @@ impl ElementNlp {
                         v.add(s as usize, -(jx[r * nx + k] * sk * rs[r]));
                         continue;
                     }
-                    // u = w v enters as B u: d/dv_j = B_j w, d/dw = B v
-                    Some(bm) if k < nx + nu => bm[r * nu + (k - nx)] * w,
-                    Some(bm) => (0..nu).map(|j| bm[r * nu + j] * y[nx + j]).sum(),
+                    Some(bm) => relaxed_input_derivative(bm, (nx, nu), &y[..nv], r, k),
                     None => unreachable!("covered: a control column only with B"),
                 };
                 v.add(s as usize, -(d * sk * rs[r]));
