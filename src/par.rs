@@ -190,14 +190,7 @@ where
         // SAFETY: the helper can no longer take the job
         unsafe { (jr.call)(jr.data) };
     } else {
-        let mut spins = 0u32;
-        while h.state.load(Ordering::Acquire) != DONE {
-            std::hint::spin_loop();
-            spins += 1;
-            if spins > 1 << 12 {
-                std::thread::yield_now();
-            }
-        }
+        wait_until(|| h.state.load(Ordering::Acquire) == DONE);
         h.state.store(IDLE, Ordering::Release);
     }
     // SAFETY: the job is finished; nobody else refers to it
@@ -207,6 +200,19 @@ where
     match (ra, rb) {
         (Ok(a), Ok(b)) => (a, b),
         (Err(e), _) | (_, Err(e)) => resume_unwind(e),
+    }
+}
+
+/// Spin until `done` (the helper finishing a job it started), yielding the core after the
+/// first few thousand tries.
+fn wait_until(done: impl Fn() -> bool) {
+    let mut spins = 0u32;
+    while !done() {
+        std::hint::spin_loop();
+        spins += 1;
+        if spins > 1 << 12 {
+            std::thread::yield_now();
+        }
     }
 }
 
@@ -285,14 +291,7 @@ impl<T: Send + 'static> Pending<T> {
                     let f = unsafe { (*job.f.get()).take() }.expect("a spawned job runs once");
                     catch_unwind(AssertUnwindSafe(f))
                 } else {
-                    let mut spins = 0u32;
-                    while !job.done.load(Ordering::Acquire) {
-                        std::hint::spin_loop();
-                        spins += 1;
-                        if spins > 1 << 12 {
-                            std::thread::yield_now();
-                        }
-                    }
+                    wait_until(|| job.done.load(Ordering::Acquire));
                     // SAFETY: done: nobody else touches `r` any more
                     unsafe { (*job.r.get()).take() }.expect("a spawned job stores its result")
                 }

@@ -528,10 +528,10 @@ pub fn pipeline(
     // Not for large horizons, where the NLP held through the relaxation would add to its peak
     // memory (about 250 MiB at N = 100,000) and its build is a small part of the run
     let ahead = ens.n * ens.plants.len() <= PREBUILD_MAX_STEPS;
-    let all = vec![vec![true; ens.plants.len()]; ens.n];
     let ((relaxed, ph, _, _), template) = solve_from(ens, "relax", &Formulation::Relax, start, opts, false, || {
         ahead.then(|| {
             let ens = ens.clone();
+            let all = vec![vec![true; ens.plants.len()]; ens.n];
             crate::par::spawn(move || {
                 let mut b = build(&ens, &Formulation::Schedule(all));
                 b.nlp.prepare();
