@@ -10,7 +10,7 @@
 //! process; peak RSS from wait4). Then the floor: the same Ipopt on banded double-integrator
 //! chains (3 variables per step per chain, exact derivatives) through our own binding.
 
-use mux_ocp::ipopt::{self, Nlp, OptValue};
+use mux_ocp::ipopt::{self, Nlp, OptValue, Pattern};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -149,7 +149,7 @@ impl Nlp for Floor {
     fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
         (vec![0.0; self.m()], vec![0.0; self.m()])
     }
-    fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
+    fn jac_structure(&self) -> Pattern<'_> {
         let (mut r, mut c) = (vec![], vec![]);
         for t in 0..self.n {
             for j in 0..self.b {
@@ -167,14 +167,14 @@ impl Nlp for Floor {
                 }
             }
         }
-        (r, c)
+        (r.into(), c.into())
     }
-    fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
+    fn hess_structure(&self) -> Pattern<'_> {
         let v: Vec<usize> = (0..self.n)
             .flat_map(|t| (0..self.b).map(move |j| (t, j)))
             .map(|(t, j)| self.x(t, j, 2))
             .collect();
-        (v.clone(), v)
+        (v.clone().into(), v.into())
     }
     fn f(&mut self, x: &[f64]) -> f64 {
         (0..self.n)

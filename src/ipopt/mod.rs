@@ -12,9 +12,14 @@ pub mod lazy;
 pub mod ma27;
 pub mod sys;
 
+use std::borrow::Cow;
 use std::ffi::CString;
 use std::os::raw::c_void;
 use std::panic::{AssertUnwindSafe, catch_unwind};
+
+/// A sparsity pattern, rows and columns per entry: borrowed from an NLP that keeps it (no
+/// copy when Ipopt asks for it) or built on request.
+pub type Pattern<'a> = (Cow<'a, [usize]>, Cow<'a, [usize]>);
 
 /// A nonlinear program in Ipopt's form: min f(x) s.t. g_L <= g(x) <= g_U, x_L <= x <= x_U.
 /// Sparse structures use 0-based (row, col) triplets; the Hessian lists its lower triangle.
@@ -28,9 +33,9 @@ pub trait Nlp {
     /// Constraint bounds (g_L, g_U).
     fn con_bounds(&self) -> (Vec<f64>, Vec<f64>);
     /// Jacobian sparsity (rows, cols).
-    fn jac_structure(&self) -> (Vec<usize>, Vec<usize>);
+    fn jac_structure(&self) -> Pattern<'_>;
     /// Lower-triangle Hessian sparsity (rows, cols) with row >= col.
-    fn hess_structure(&self) -> (Vec<usize>, Vec<usize>);
+    fn hess_structure(&self) -> Pattern<'_>;
     /// Number of Jacobian entries (override to avoid building the structure for its length).
     fn jac_nnz(&self) -> usize {
         self.jac_structure().0.len()
@@ -548,11 +553,11 @@ impl Nlp for OneVar {
     fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
         (vec![], vec![])
     }
-    fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
-        (vec![], vec![])
+    fn jac_structure(&self) -> Pattern<'_> {
+        (Cow::Borrowed(&[]), Cow::Borrowed(&[]))
     }
-    fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
-        (vec![0], vec![0])
+    fn hess_structure(&self) -> Pattern<'_> {
+        (Cow::Borrowed(&[0]), Cow::Borrowed(&[0]))
     }
     fn f(&mut self, x: &[f64]) -> f64 {
         if x[0] > self.nan_above {
@@ -809,11 +814,11 @@ mod tests {
             fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
                 unreachable!("bounds asked for before the size check")
             }
-            fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
-                (vec![], vec![])
+            fn jac_structure(&self) -> Pattern<'_> {
+                (Cow::Borrowed(&[]), Cow::Borrowed(&[]))
             }
-            fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
-                (vec![], vec![])
+            fn hess_structure(&self) -> Pattern<'_> {
+                (Cow::Borrowed(&[]), Cow::Borrowed(&[]))
             }
             fn f(&mut self, _: &[f64]) -> f64 {
                 0.0

@@ -624,6 +624,7 @@ mod tests {
         nlp.grad_f(x, &mut g);
         // Jacobian as dense columns by FD of g(x)
         let (jr, jc) = nlp.jac_structure();
+        let (jr, jc) = (jr.into_owned(), jc.into_owned());
         let mut jv = vec![0.0; jr.len()];
         nlp.jac_values(x, &mut jv);
         let mut jd = std::collections::HashMap::new();
@@ -634,6 +635,7 @@ mod tests {
         let lam: Vec<f64> = (0..m).map(|r| ((r * 7919 % 13) as f64 - 6.0) / 6.0).collect();
         let sigma = 0.7;
         let (hr, hc) = nlp.hess_structure();
+        let (hr, hc) = (hr.into_owned(), hc.into_owned());
         let mut hv = vec![0.0; hr.len()];
         nlp.hess_values(x, sigma, &lam, &mut hv);
         let mut hd = std::collections::HashMap::new();
@@ -758,12 +760,14 @@ mod tests {
                 let mut maps = vec![];
                 for b in nlp.iter_mut() {
                     let (jr, jc) = b.jac_structure();
+                    let (jr, jc) = (jr.into_owned(), jc.into_owned());
                     let (hr, hc) = b.hess_structure();
+                    let (hr, hc) = (hr.into_owned(), hc.into_owned());
                     let (mut jv, mut hv) = (vec![0.0; jr.len()], vec![0.0; hr.len()]);
                     b.jac_values(&x, &mut jv);
                     b.hess_values(&x, 0.7, &lam, &mut hv);
-                    let j: HashMap<(usize, usize), f64> = jr.into_iter().zip(jc).zip(jv).collect();
-                    let h: HashMap<(usize, usize), f64> = hr.into_iter().zip(hc).zip(hv).collect();
+                    let j: HashMap<(usize, usize), f64> = jr.iter().copied().zip(jc.iter().copied()).zip(jv).collect();
+                    let h: HashMap<(usize, usize), f64> = hr.iter().copied().zip(hc.iter().copied()).zip(hv).collect();
                     maps.push((j, h));
                 }
                 let ((jd, hd), (js, hs)) = (&maps[0], &maps[1]);
@@ -896,6 +900,7 @@ mod tests {
             let x = point(&ens, &b);
             let lam: Vec<f64> = (0..b.nlp.m()).map(|r| (r as f64 * 1.3).sin()).collect();
             let (hr, hc) = b.nlp.hess_structure();
+            let (hr, hc) = (hr.into_owned(), hc.into_owned());
             let mut exact = vec![0.0; hr.len()];
             b.nlp.hess_values(&x, 0.7, &lam, &mut exact);
             // the switch: armed, it fires at the first iteration with an inertia correction

@@ -12,6 +12,7 @@
 use crate::ipopt;
 use crate::plant::{Model, Scalar};
 use num_dual::{Dual64, HyperDual64};
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
 
@@ -1334,11 +1335,11 @@ impl ipopt::Nlp for ElementNlp {
         };
         (f(&self.gl), f(&self.gu))
     }
-    fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
-        (self.jac_rows.clone(), self.jac_cols.clone())
+    fn jac_structure(&self) -> ipopt::Pattern<'_> {
+        (Cow::Borrowed(&self.jac_rows), Cow::Borrowed(&self.jac_cols))
     }
-    fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
-        (self.hess_rows.clone(), self.hess_cols.clone())
+    fn hess_structure(&self) -> ipopt::Pattern<'_> {
+        (Cow::Borrowed(&self.hess_rows), Cow::Borrowed(&self.hess_cols))
     }
     fn jac_nnz(&self) -> usize {
         self.jac_rows.len()

@@ -21,13 +21,14 @@
 //! Certificate B (abnormal, nu = 0) is met by chi = (c, c) on every feasible multiplexed
 //! trajectory; it is evaluated directly and proves nothing.
 
-use crate::ipopt::{self, Nlp, OptValue};
+use crate::ipopt::{self, Nlp, OptValue, Pattern};
 use crate::mux::build::{Built, Formulation, build};
 use crate::ocp::Kind;
 use crate::scenario::Ensemble;
 use crate::traj::Trajectory;
 use crate::verify::primal::Where;
 use serde::Serialize;
+use std::borrow::Cow;
 
 /// A variable within this distance of a bound (scaled units, relative to the bound) may carry
 /// a sign-constrained multiplier for it (epsilon-active set): interior-point solutions stop
@@ -210,11 +211,11 @@ impl Nlp for Lsq {
     fn con_bounds(&self) -> (Vec<f64>, Vec<f64>) {
         (vec![], vec![])
     }
-    fn jac_structure(&self) -> (Vec<usize>, Vec<usize>) {
-        (vec![], vec![])
+    fn jac_structure(&self) -> Pattern<'_> {
+        (Cow::Borrowed(&[]), Cow::Borrowed(&[]))
     }
-    fn hess_structure(&self) -> (Vec<usize>, Vec<usize>) {
-        (self.hrow.clone(), self.hcol.clone())
+    fn hess_structure(&self) -> Pattern<'_> {
+        (Cow::Borrowed(&self.hrow), Cow::Borrowed(&self.hcol))
     }
     fn f(&mut self, y: &[f64]) -> f64 {
         let r: f64 = (0..self.nrows()).map(|q| self.residual(y, q).powi(2)).sum();
@@ -296,6 +297,7 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
     let mut grad = vec![0.0; n];
     b.nlp.grad_f(&x, &mut grad);
     let (jr, jc) = b.nlp.jac_structure();
+    let (jr, jc) = (jr.into_owned(), jc.into_owned());
     let mut jv = vec![0.0; jr.len()];
     b.nlp.jac_values(&x, &mut jv);
     let mut cols: Vec<Vec<(usize, f64)>> = vec![vec![]; n];
