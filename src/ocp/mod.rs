@@ -507,6 +507,9 @@ pub struct ElementNlp {
     pub gu: Vec<f64>,
     /// Elements, in the order they were added.
     pub elements: Vec<Element>,
+    /// The objective elements, copied out of `elements` in their order: the objective and
+    /// gradient callbacks walk these only.
+    objective: Vec<Element>,
     /// The distinct kinds the elements name (change them only before the first evaluation:
     /// the constant Jacobian columns are cached then).
     pub kinds: Vec<Kind>,
@@ -870,6 +873,7 @@ impl Builder {
             jslot.len() < u32::MAX as usize && hr.len() < u32::MAX as usize,
             "NLP too large for 32-bit element indices"
         );
+        let objective = elements.iter().filter(|e| e.objective).cloned().collect();
         ElementNlp {
             models: self.models,
             h: self.h,
@@ -879,6 +883,7 @@ impl Builder {
             gl: self.gl,
             gu: self.gu,
             elements,
+            objective,
             kinds,
             vars: evars,
             jvars: ejv,
@@ -965,7 +970,7 @@ impl ElementNlp {
     pub fn objective_physical(&self, xp: &[f64]) -> f64 {
         let mut s = 0.0;
         let mut out = [0.0; MAXR];
-        for e in self.elements.iter().filter(|e| e.objective) {
+        for e in &self.objective {
             let y: Vec<f64> = self.evars(e).iter().map(|&v| xp[v as usize]).collect();
             self.kind(e).eval(&self.models, self.h, &y, &mut out);
             s += out[0];
@@ -1183,7 +1188,7 @@ impl ElementNlp {
         let mut s = 0.0;
         let mut y = [0.0; MAXV];
         let mut out = [0.0; MAXR];
-        for e in self.elements.iter().filter(|e| e.objective) {
+        for e in &self.objective {
             let nv = self.local(e, x, &mut y);
             self.kind(e).eval(&self.models, self.h, &y[..nv], &mut out);
             s += out[0];
@@ -1196,7 +1201,7 @@ impl ElementNlp {
         let mut yd = [Dual64::from_re(0.0); MAXV];
         let mut out = [Dual64::from_re(0.0); MAXR];
         let mut dy = [0.0; MAXV];
-        for e in self.elements.iter().filter(|e| e.objective) {
+        for e in &self.objective {
             let nv = self.local(e, x, &mut y);
             let (kind, ev) = (self.kind(e), self.evars(e));
             if self.closed_form && closed_gradient(kind, &y[..nv], &mut dy) {
