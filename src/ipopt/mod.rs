@@ -52,6 +52,15 @@ pub trait Nlp {
     fn g(&mut self, x: &[f64], g: &mut [f64]);
     /// Jacobian values in the order of `jac_structure`.
     fn jac_values(&mut self, x: &[f64], v: &mut [f64]);
+    /// Jacobian values into Ipopt's own array; returns whether all of them are finite. `kept`:
+    /// `v` is the array the previous successful call of this solve filled, unchanged since
+    /// (Ipopt keeps one such array per solve and only reads it), so values that do not depend
+    /// on x may be left as they are.
+    fn jac_values_kept(&mut self, x: &[f64], v: &mut [f64], kept: bool) -> bool {
+        let _ = kept;
+        self.jac_values(x, v);
+        all_finite(v)
+    }
     /// Hessian of sigma*f + sum lambda_k g_k, in the order of `hess_structure`.
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]);
     /// Called once per Ipopt iteration; return false to stop.
@@ -211,6 +220,8 @@ struct Ctx<'a> {
     regularized: usize,
     cb_time: f64,
     failed: usize,
+    /// Ipopt's Jacobian array (address, length) as the last successful Jacobian call left it
+    jac_kept: Option<(usize, usize)>,
 }
 
 fn guard<F: FnOnce(&mut Ctx) -> bool>(ud: sys::UserDataPtr, f: F) -> sys::Bool {
@@ -225,7 +236,7 @@ fn guard<F: FnOnce(&mut Ctx) -> bool>(ud: sys::UserDataPtr, f: F) -> sys::Bool {
     ok as sys::Bool
 }
 
-fn all_finite(v: &[f64]) -> bool {
+pub(crate) fn all_finite(v: &[f64]) -> bool {
     // 0 x is 0 for a finite x and NaN otherwise; the sum has no early exit, so it vectorizes
     // (`all(is_finite)` did not: a tenth of the Jacobian callback's instructions)
     v.iter().fold(0.0, |acc, x| acc + x * 0.0) == 0.0
@@ -296,8 +307,14 @@ extern "C" fn cb_jac(
         } else {
             let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
             let v = unsafe { std::slice::from_raw_parts_mut(values, nele as usize) };
-            c.nlp.jac_values(x, v);
-            all_finite(v)
+            // taken first: a call that fails or panics leaves the array half written
+            let here = (values as usize, nele as usize);
+            let kept = c.jac_kept.take() == Some(here);
+            let ok = c.nlp.jac_values_kept(x, v, kept);
+            if ok {
+                c.jac_kept = Some(here);
+            }
+            ok
         }
     })
 }
@@ -757,6 +774,7 @@ pub fn solve(
         regularized: 0,
         cb_time: 0.0,
         failed: 0,
+        jac_kept: None,
     };
     // SAFETY: all arrays sized n or m; ctx outlives the call.
     let code = unsafe {

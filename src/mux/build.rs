@@ -949,6 +949,40 @@ mod tests {
         }
     }
 
+    /// The constant Jacobian columns written once into Ipopt's own array (not at every call)
+    /// give the solve of writing them at every call, bit for bit, with the callbacks in halves
+    /// and in one part.
+    #[test]
+    fn constant_jacobian_columns_left_in_ipopts_array_give_the_same_solve() {
+        use crate::ipopt::{LDL, OptValue, solve};
+        let mut ens = scen("quick_satellites.toml");
+        ens.n = 400;
+        let opts = vec![
+            ("linear_solver".to_string(), OptValue::Str(LDL.into())),
+            ("tol".to_string(), OptValue::Num(1e-8)),
+            ("mu_strategy".to_string(), OptValue::Str("adaptive".into())),
+        ];
+        for split in [true, false] {
+            let run = |reuse: bool| {
+                let mut b = build(&ens, &Formulation::Relax);
+                b.nlp.split_callbacks = split;
+                b.nlp.reuse_kept_jacobian = reuse;
+                let x0 = b.pack(&ens, &initial_guess(&ens, None));
+                let s = solve(&mut b.nlp, &x0, &opts, &Default::default()).unwrap();
+                assert_eq!(b.nlp.halves_at().is_some(), split);
+                (
+                    s.code,
+                    s.iterations,
+                    s.x.iter().map(|v| v.to_bits()).collect::<Vec<u64>>(),
+                )
+            };
+            let (kept, fresh) = (run(true), run(false));
+            assert_eq!(kept.0, crate::ipopt::ReturnCode::SolveSucceeded, "split {split}");
+            assert!(kept.1 > 5, "split {split}: {} iterations", kept.1);
+            assert!(kept == fresh, "split {split}: the solves differ");
+        }
+    }
+
     #[test]
     fn ipopt_derivative_checker_passes() {
         let mut ens = scen("quick_uw.toml");

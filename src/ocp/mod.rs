@@ -555,6 +555,9 @@ pub struct ElementNlp {
     halves_tried: bool,
     /// Let the callbacks split the elements (the default; tests compare with one part).
     pub split_callbacks: bool,
+    /// Leave the constant Jacobian columns in Ipopt's array once written there (the default;
+    /// see [`ipopt::Nlp::jac_values_kept`]; tests compare with writing them at every call).
+    pub reuse_kept_jacobian: bool,
 }
 
 /// Below this many elements the callbacks run on one thread (a half would cost less than
@@ -575,12 +578,15 @@ struct Halves {
     jcut: Option<usize>,
 }
 
-/// Where a callback's terms go: straight into the output (`v[slot] += d`), or, for the
-/// second half's terms on shared slots, into `later`, applied after both halves.
+/// Where a callback's terms go: straight into the output (`v[slot] += d`, or
+/// [`Sink::assign`]ed), or, for the second half's terms on shared slots, into `later`, applied
+/// after both halves. `bad`: a term that is not finite went in (the Jacobian callback records
+/// it; not per term here, where it would be a load and a store per term).
 struct Sink<'a> {
     v: *mut f64,
     len: usize,
     shared: Option<(&'a [bool], &'a mut Vec<(u32, f64)>)>,
+    bad: bool,
 }
 
 // SAFETY: the two sinks of one call write disjoint slots (the Halves invariant above); the
@@ -588,6 +594,15 @@ struct Sink<'a> {
 unsafe impl Send for Sink<'_> {}
 
 impl Sink<'_> {
+    /// An output of `len` values at `v`, terms added.
+    fn to(v: *mut f64, len: usize) -> Self {
+        Sink {
+            v,
+            len,
+            shared: None,
+            bad: false,
+        }
+    }
     #[inline(always)]
     fn add(&mut self, slot: usize, d: f64) {
         if let Some((sh, later)) = &mut self.shared
@@ -599,6 +614,14 @@ impl Sink<'_> {
         assert!(slot < self.len);
         // SAFETY: slot < len; no other thread writes this slot during the call
         unsafe { *self.v.add(slot) += d };
+    }
+    /// `v[slot] = 0 + d`, the one term of a slot that gets one (a nonlinear Jacobian entry,
+    /// never shared): the bits of adding it to a zero, without clearing the slot first.
+    #[inline(always)]
+    fn assign(&mut self, slot: usize, d: f64) {
+        assert!(slot < self.len);
+        // SAFETY: as in `add`
+        unsafe { *self.v.add(slot) = 0.0 + d };
     }
     /// `v[slot] = d` (a slot only this half writes).
     #[inline(always)]
@@ -905,6 +928,7 @@ impl Builder {
             halves: None,
             halves_tried: false,
             split_callbacks: true,
+            reuse_kept_jacobian: true,
         }
     }
 }
@@ -927,7 +951,7 @@ impl ElementNlp {
     /// for the next evaluations when finite (a NaN start is evaluated again).
     fn constant_columns(&mut self, x: &[f64], c: &mut [f64]) {
         c.fill(0.0);
-        self.jac_columns(x, c, false);
+        self.jac_columns::<false>(x, c);
         if c.iter().all(|a| a.is_finite()) {
             self.jac_const = Some(c.to_vec());
         }
@@ -984,34 +1008,42 @@ impl ElementNlp {
             _ => None,
         }
     }
-    /// Adds the Jacobian columns of the nonlinear local variables (`nonlinear`) or of the
-    /// others (constant columns) at the physical point x to `v`.
-    fn jac_columns(&self, x: &[f64], v: &mut [f64], nonlinear: bool) {
+    /// The Jacobian columns of the nonlinear local variables at the physical point x into `v`
+    /// (`NONLINEAR`: each of their entries assigned, see [`Sink::assign`]; returns whether one
+    /// is not finite), or those of the others (the constant columns) added to `v`.
+    fn jac_columns<const NONLINEAR: bool>(&self, x: &[f64], v: &mut [f64]) -> bool {
         let (vp, len) = (v.as_mut_ptr(), v.len());
-        let sink = |shared| Sink { v: vp, len, shared };
         match &self.halves {
             Some(h) => {
                 let (a, b) = self.elements.split_at(h.m);
-                let (mut s0, mut s1) = (sink(None), sink(None));
+                let (mut s0, mut s1) = (Sink::to(vp, len), Sink::to(vp, len));
                 crate::par::join(
-                    || self.jac_columns_in(a, x, &mut s0, nonlinear),
-                    || self.jac_columns_in(b, x, &mut s1, nonlinear),
+                    || self.jac_columns_in::<NONLINEAR>(a, x, &mut s0),
+                    || self.jac_columns_in::<NONLINEAR>(b, x, &mut s1),
                 );
+                s0.bad || s1.bad
             }
-            None => self.jac_columns_in(&self.elements, x, &mut sink(None), nonlinear),
+            None => {
+                let mut s = Sink::to(vp, len);
+                self.jac_columns_in::<NONLINEAR>(&self.elements, x, &mut s);
+                s.bad
+            }
         }
     }
     /// [`ElementNlp::jac_columns`] of the elements `els`.
-    fn jac_columns_in(&self, els: &[Element], x: &[f64], v: &mut Sink, nonlinear: bool) {
+    fn jac_columns_in<const NONLINEAR: bool>(&self, els: &[Element], x: &[f64], v: &mut Sink) {
+        let nonlinear = NONLINEAR;
         let mut y = [0.0; MAXV];
         let mut cols = [0usize; MAXV];
         let mut jx = [0.0; MAXR * MAXR];
         let mut yd = [Dual64::from_re(0.0); MAXV];
         let mut out = [Dual64::from_re(0.0); MAXR];
+        let mut bad = false;
         for e in els.iter().filter(|e| !e.objective) {
             let nv = e.nv as usize;
             let jvars = &self.jvars[e.j0 as usize..e.j0 as usize + e.nj as usize];
-            if nonlinear && self.closed_dynamics_columns(e, jvars, x, &mut y, &mut jx, v) {
+            if nonlinear && let Some(b) = self.closed_dynamics_columns(e, jvars, x, &mut y, &mut jx, v) {
+                bad |= b;
                 continue;
             }
             let nc = if nonlinear {
@@ -1038,7 +1070,12 @@ impl ElementNlp {
             let mut add = |r: usize, k: usize, d: f64| {
                 let s = js[r * nv + k];
                 if s != NO_SLOT {
-                    v.add(s as usize, d);
+                    if NONLINEAR {
+                        bad |= !d.is_finite();
+                        v.assign(s as usize, d);
+                    } else {
+                        v.add(s as usize, d);
+                    }
                 }
             };
             let mut nc = nc;
@@ -1117,12 +1154,13 @@ impl ElementNlp {
                 }
             }
         }
+        v.bad |= bad;
     }
     /// The nonlinear Jacobian columns of a dynamics element when the closed forms cover all of
     /// them (the states through [`Model::state_jacobian`], a relaxed control's v and w through
     /// B), in one pass over them: the same values as the general path of
-    /// [`ElementNlp::jac_columns_in`], without its column lists. False (nothing added) when
-    /// they do not.
+    /// [`ElementNlp::jac_columns_in`], without its column lists; whether one of them is not
+    /// finite. None (nothing added) when they do not.
     fn closed_dynamics_columns(
         &self,
         e: &Element,
@@ -1131,9 +1169,9 @@ impl ElementNlp {
         y: &mut [f64; MAXV],
         jx: &mut [f64; MAXR * MAXR],
         v: &mut Sink,
-    ) -> bool {
+    ) -> Option<bool> {
         let (true, Kind::Dynamics { plant, ctrl }) = (self.closed_form, self.kind(e)) else {
-            return false;
+            return None;
         };
         let md = &self.models[*plant];
         let (nx, nu) = (md.nx(), md.nu());
@@ -1143,12 +1181,13 @@ impl ElementNlp {
         };
         let covered = |k: usize| k < nx || (b.is_some() && k <= nx + nu);
         if !jvars.iter().all(|&k| covered(k as usize)) {
-            return false;
+            return None;
         }
         self.local(e, x, y);
         if !md.state_jacobian(self.h, &y[..nx], jx) {
-            return false;
+            return None;
         }
+        let mut bad = false;
         let nv = e.nv as usize;
         let ev = self.evars(e);
         let rs = &self.row_scale[e.row0..e.row0 + nx];
@@ -1162,17 +1201,16 @@ impl ElementNlp {
                     continue;
                 }
                 let d = match b {
-                    _ if k < nx => {
-                        v.add(s as usize, -(jx[r * nx + k] * sk * rs[r]));
-                        continue;
-                    }
+                    _ if k < nx => jx[r * nx + k],
                     Some(bm) => relaxed_input_derivative(bm, (nx, nu), &y[..nv], r, k),
                     None => unreachable!("covered: a control column only with B"),
                 };
-                v.add(s as usize, -(d * sk * rs[r]));
+                let d = -(d * sk * rs[r]);
+                bad |= !d.is_finite();
+                v.assign(s as usize, d);
             }
         }
-        true
+        Some(bad)
     }
     /// Jacobian in triplets (rows, cols) and gradient, at scaled x.
     pub fn jac_triplets(&self) -> (&[usize], &[usize]) {
@@ -1229,73 +1267,60 @@ impl ElementNlp {
         match &this.halves {
             Some(h) => {
                 let (a, b) = this.elements.split_at(h.m);
-                let (mut s0, mut s1) = (
-                    Sink {
-                        v: gp,
-                        len,
-                        shared: None,
-                    },
-                    Sink {
-                        v: gp,
-                        len,
-                        shared: None,
-                    },
-                );
+                let (mut s0, mut s1) = (Sink::to(gp, len), Sink::to(gp, len));
                 crate::par::join(|| this.g_in(a, x, &mut s0), || this.g_in(b, x, &mut s1));
             }
-            None => this.g_in(
-                &this.elements,
-                x,
-                &mut Sink {
-                    v: gp,
-                    len,
-                    shared: None,
-                },
-            ),
+            None => this.g_in(&this.elements, x, &mut Sink::to(gp, len)),
         }
     }
-    fn jac_values_at(&mut self, x: &[f64], v: &mut [f64]) {
+    /// The Jacobian at the physical point x into `v`; whether its values are all finite.
+    /// `kept`: `v` holds the values of the previous call, and the constant columns are left as
+    /// they are (see [`ipopt::Nlp::jac_values_kept`]).
+    fn jac_values_at(&mut self, x: &[f64], v: &mut [f64], kept: bool) -> bool {
         // Columns of variables that enter linearly are constant (a dynamics row
         // x_{t+1,r} - f_r in x_{t+1}, controls through a constant input matrix, sums):
-        // evaluated once, copied afterwards; only the nonlinear columns get dual passes.
+        // evaluated once, copied afterwards into an array that does not hold them yet (into
+        // Ipopt's own, once per solve: measured, the copy and a check of the whole array were
+        // half of this callback's time at N = 1,170, bound by memory traffic); only the
+        // nonlinear columns are evaluated at each call. The constants are finite (kept only
+        // then), so only the nonlinear values are checked.
         self.ensure_halves();
-        if let (Some(c), Some(Halves { m, jcut: Some(cut), .. })) = (&self.jac_const, &self.halves) {
-            // each half copies its own constant columns, then adds its nonlinear ones
+        let Some(c) = &self.jac_const else {
+            self.constant_columns(x, v);
+            self.jac_columns::<true>(x, v);
+            return ipopt::all_finite(v);
+        };
+        if let Some(Halves { m, jcut: Some(cut), .. }) = &self.halves {
+            // each half copies its own constant columns, then assigns its nonlinear ones
             let (vp, len) = (v.as_mut_ptr(), v.len());
             let (a, b) = self.elements.split_at(*m);
             let half = |els: &[Element], r: std::ops::Range<usize>, mut sink: Sink| {
                 assert!(r.end <= sink.len && c.len() == sink.len);
-                // SAFETY: in bounds; the two ranges are disjoint and only this half writes
-                // its slots (the Halves invariant)
-                unsafe { std::ptr::copy_nonoverlapping(c.as_ptr().add(r.start), sink.v.add(r.start), r.len()) };
-                self.jac_columns_in(els, x, &mut sink, true);
+                if !kept {
+                    // SAFETY: in bounds; the two ranges are disjoint and only this half writes
+                    // its slots (the Halves invariant)
+                    unsafe { std::ptr::copy_nonoverlapping(c.as_ptr().add(r.start), sink.v.add(r.start), r.len()) };
+                }
+                self.jac_columns_in::<true>(els, x, &mut sink);
+                sink.bad
             };
-            let (s0, s1) = (
-                Sink {
-                    v: vp,
-                    len,
-                    shared: None,
-                },
-                Sink {
-                    v: vp,
-                    len,
-                    shared: None,
-                },
-            );
-            crate::par::join(|| half(a, 0..*cut, s0), || half(b, *cut..len, s1));
-            return;
+            let (s0, s1) = (Sink::to(vp, len), Sink::to(vp, len));
+            let (bad0, bad1) = crate::par::join(|| half(a, 0..*cut, s0), || half(b, *cut..len, s1));
+            return !(bad0 || bad1);
         }
-        match &self.jac_const {
-            Some(c) => v.copy_from_slice(c),
-            None => self.constant_columns(x, v),
+        if !kept {
+            v.copy_from_slice(c);
         }
-        self.jac_columns(x, v, true);
+        !self.jac_columns::<true>(x, v)
     }
     fn hess_values_at(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
         v.iter_mut().for_each(|a| *a = 0.0);
         self.ensure_halves();
         let (vp, len) = (v.as_mut_ptr(), v.len());
-        let sink = |shared| Sink { v: vp, len, shared };
+        let sink = |shared| Sink {
+            shared,
+            ..Sink::to(vp, len)
+        };
         let this = &*self;
         match &this.halves {
             Some(h) => {
@@ -1369,9 +1394,13 @@ impl ipopt::Nlp for ElementNlp {
         self.xs = xs;
     }
     fn jac_values(&mut self, x: &[f64], v: &mut [f64]) {
+        self.jac_values_kept(x, v, false);
+    }
+    fn jac_values_kept(&mut self, x: &[f64], v: &mut [f64], kept: bool) -> bool {
         let xs = self.physical(x);
-        self.jac_values_at(&xs, v);
+        let finite = self.jac_values_at(&xs, v, kept && self.reuse_kept_jacobian);
         self.xs = xs;
+        finite
     }
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
         let xs = self.physical(x);
