@@ -63,6 +63,12 @@ pub trait Nlp {
     }
     /// Hessian of sigma*f + sum lambda_k g_k, in the order of `hess_structure`.
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]);
+    /// Ipopt's callbacks call this before each evaluation; `new_x` false: the point is that of
+    /// Ipopt's previous evaluation, so work that depends on the point alone may be kept from
+    /// it. A direct evaluation (not from Ipopt) comes without it and reuses nothing.
+    fn ipopt_point(&mut self, new_x: bool) {
+        let _ = new_x;
+    }
     /// Called once per Ipopt iteration; return false to stop.
     fn intermediate(&mut self, _info: &IterInfo) -> bool {
         true
@@ -236,14 +242,20 @@ fn guard<F: FnOnce(&mut Ctx) -> bool>(ud: sys::UserDataPtr, f: F) -> sys::Bool {
     ok as sys::Bool
 }
 
+/// Pass Ipopt's `new_x` on to the NLP.
+fn same_point(c: &mut Ctx, new_x: sys::Bool) {
+    c.nlp.ipopt_point(new_x != 0);
+}
+
 pub(crate) fn all_finite(v: &[f64]) -> bool {
     // 0 x is 0 for a finite x and NaN otherwise; the sum has no early exit, so it vectorizes
     // (`all(is_finite)` did not: a tenth of the Jacobian callback's instructions)
     v.iter().fold(0.0, |acc, x| acc + x * 0.0) == 0.0
 }
 
-extern "C" fn cb_f(n: sys::Index, x: *mut f64, _new: sys::Bool, obj: *mut f64, ud: sys::UserDataPtr) -> sys::Bool {
+extern "C" fn cb_f(n: sys::Index, x: *mut f64, new: sys::Bool, obj: *mut f64, ud: sys::UserDataPtr) -> sys::Bool {
     guard(ud, |c| {
+        same_point(c, new);
         // SAFETY: Ipopt passes arrays of the sizes it was given.
         let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
         let v = c.nlp.f(x);
@@ -252,8 +264,9 @@ extern "C" fn cb_f(n: sys::Index, x: *mut f64, _new: sys::Bool, obj: *mut f64, u
     })
 }
 
-extern "C" fn cb_grad_f(n: sys::Index, x: *mut f64, _new: sys::Bool, g: *mut f64, ud: sys::UserDataPtr) -> sys::Bool {
+extern "C" fn cb_grad_f(n: sys::Index, x: *mut f64, new: sys::Bool, g: *mut f64, ud: sys::UserDataPtr) -> sys::Bool {
     guard(ud, |c| {
+        same_point(c, new);
         let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
         let g = unsafe { std::slice::from_raw_parts_mut(g, n as usize) };
         c.nlp.grad_f(x, g);
@@ -264,12 +277,13 @@ extern "C" fn cb_grad_f(n: sys::Index, x: *mut f64, _new: sys::Bool, g: *mut f64
 extern "C" fn cb_g(
     n: sys::Index,
     x: *mut f64,
-    _new: sys::Bool,
+    new: sys::Bool,
     m: sys::Index,
     g: *mut f64,
     ud: sys::UserDataPtr,
 ) -> sys::Bool {
     guard(ud, |c| {
+        same_point(c, new);
         let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
         let g = unsafe { std::slice::from_raw_parts_mut(g, m as usize) };
         c.nlp.g(x, g);
@@ -291,7 +305,7 @@ fn write_structure(r: &[usize], cc: &[usize], irow: *mut sys::Index, jcol: *mut 
 extern "C" fn cb_jac(
     n: sys::Index,
     x: *mut f64,
-    _new: sys::Bool,
+    new: sys::Bool,
     _m: sys::Index,
     nele: sys::Index,
     irow: *mut sys::Index,
@@ -305,6 +319,7 @@ extern "C" fn cb_jac(
             write_structure(&r, &cc, irow, jcol, nele);
             true
         } else {
+            same_point(c, new);
             let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
             let v = unsafe { std::slice::from_raw_parts_mut(values, nele as usize) };
             // taken first: a call that fails or panics leaves the array half written
@@ -322,7 +337,7 @@ extern "C" fn cb_jac(
 extern "C" fn cb_h(
     n: sys::Index,
     x: *mut f64,
-    _new: sys::Bool,
+    new: sys::Bool,
     sigma: f64,
     m: sys::Index,
     lambda: *mut f64,
@@ -339,6 +354,7 @@ extern "C" fn cb_h(
             write_structure(&r, &cc, irow, jcol, nele);
             true
         } else {
+            same_point(c, new);
             let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
             let l = unsafe { std::slice::from_raw_parts(lambda, m as usize) };
             let v = unsafe { std::slice::from_raw_parts_mut(values, nele as usize) };

@@ -807,6 +807,36 @@ mod tests {
         (x, (0..b.nlp.m()).map(|r| (r as f64 * 1.3).sin()).collect())
     }
 
+    /// The scaled point is reused only when Ipopt says the point is its previous one: not for a
+    /// direct evaluation, nor for Ipopt's after a direct one.
+    #[test]
+    fn the_point_is_reused_only_at_ipopts_word() {
+        use crate::ipopt::Nlp;
+        let ens = scen("quick_satellites.toml");
+        let mut b = build(&ens, &Formulation::Relax);
+        let x1 = point(&ens, &b);
+        let (x2, _) = moved_point(&ens, &b);
+        let g_at = |nlp: &mut ElementNlp, x: &[f64], ipopt: Option<bool>| {
+            if let Some(new_x) = ipopt {
+                nlp.ipopt_point(new_x);
+            }
+            let mut g = vec![0.0; nlp.m()];
+            nlp.g(x, &mut g);
+            g
+        };
+        let (g1, g2) = (g_at(&mut b.nlp, &x1, None), g_at(&mut b.nlp, &x2, None));
+        assert_ne!(g1, g2);
+        // Ipopt's word taken: an evaluation "at the same point" gives the previous point's values
+        assert_eq!(g_at(&mut b.nlp, &x1, Some(true)), g1);
+        assert_eq!(g_at(&mut b.nlp, &x2, Some(false)), g1, "the point was not reused");
+        // a direct evaluation in between: computed afresh, and Ipopt's next one too
+        assert_eq!(g_at(&mut b.nlp, &x2, None), g2);
+        assert_eq!(g_at(&mut b.nlp, &x1, Some(false)), g1);
+        // without Ipopt's word, never reused
+        assert_eq!(g_at(&mut b.nlp, &x2, None), g2);
+        assert_eq!(g_at(&mut b.nlp, &x1, None), g1);
+    }
+
     /// The callbacks of a long horizon run in two halves (on two threads when there are two):
     /// the same constraints, Jacobian and Hessian, bit for bit, as one part on one thread.
     #[test]

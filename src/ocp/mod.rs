@@ -532,8 +532,17 @@ pub struct ElementNlp {
     /// Jacobian values of the constant columns (computed at the first evaluation).
     jac_const: Option<Vec<f64>>,
     /// The physical point x_i scale_i of the callback being evaluated (see
-    /// [`ElementNlp::physical`]), kept between callbacks for its allocation.
+    /// [`ElementNlp::physical`]), kept between callbacks for its allocation and for the next
+    /// callback at the same point.
     xs: Vec<f64>,
+    /// `xs` is the whole point of the last callback, which came from Ipopt and ran through
+    xs_whole: bool,
+    /// the next evaluation comes from Ipopt (see [`ipopt::Nlp::ipopt_point`]) ...
+    from_ipopt: bool,
+    /// ... and Ipopt said it is at the point of its previous one
+    same_point: bool,
+    /// the evaluation under way came from Ipopt
+    xs_from_ipopt: bool,
     /// Use the models' closed-form state derivatives where they have them (default); false
     /// takes dual numbers everywhere (the tests compare the two).
     pub closed_form: bool,
@@ -920,6 +929,10 @@ impl Builder {
             hess_cols: hc,
             jac_const: None,
             xs: Vec::new(),
+            xs_whole: false,
+            from_ipopt: false,
+            same_point: false,
+            xs_from_ipopt: false,
             closed_form: true,
             on_iter: None,
             convexify_on_inertia: false,
@@ -982,13 +995,28 @@ impl ElementNlp {
         e.nv as usize
     }
     /// The physical point x_i scale_i of Ipopt's scaled x, taken out of `self.xs` (put it back
-    /// after the callback): each variable scaled once per callback, not once per element that
-    /// reads it (the same product, so the same bits).
+    /// with [`ElementNlp::keep`] after the callback): each variable scaled once per callback,
+    /// not once per element that reads it (the same product, so the same bits), and not at all
+    /// when Ipopt said the point is the previous one ([`ipopt::Nlp::same_point`]; measured,
+    /// half of the callbacks at N = 1,170, each a pass over three arrays of n values).
     fn physical(&mut self, x: &[f64]) -> Vec<f64> {
+        // the flags Ipopt's callback set are used up here, whatever happens next
+        self.xs_from_ipopt = std::mem::take(&mut self.from_ipopt);
+        let reuse = std::mem::take(&mut self.same_point) && self.xs_from_ipopt && self.xs_whole;
+        // until it is put back whole
+        self.xs_whole = false;
         let mut xs = std::mem::take(&mut self.xs);
-        xs.clear();
-        xs.extend(x.iter().zip(&self.scale).map(|(a, s)| a * s));
+        if !reuse || xs.len() != x.len() {
+            xs.clear();
+            xs.extend(x.iter().zip(&self.scale).map(|(a, s)| a * s));
+        }
         xs
+    }
+    /// Put back the point [`ElementNlp::physical`] took out, after a callback that ran through
+    /// (reusable by the next one if this one came from Ipopt).
+    fn keep(&mut self, xs: Vec<f64>) {
+        self.xs = xs;
+        self.xs_whole = self.xs_from_ipopt;
     }
     /// Physical objective (unscaled) at physical point x.
     pub fn objective_physical(&self, xp: &[f64]) -> f64 {
@@ -1380,18 +1408,18 @@ impl ipopt::Nlp for ElementNlp {
     fn f(&mut self, x: &[f64]) -> f64 {
         let xs = self.physical(x);
         let r = self.f_at(&xs);
-        self.xs = xs;
+        self.keep(xs);
         r
     }
     fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
         let xs = self.physical(x);
         self.grad_f_at(&xs, g);
-        self.xs = xs;
+        self.keep(xs);
     }
     fn g(&mut self, x: &[f64], g: &mut [f64]) {
         let xs = self.physical(x);
         self.g_at(&xs, g);
-        self.xs = xs;
+        self.keep(xs);
     }
     fn jac_values(&mut self, x: &[f64], v: &mut [f64]) {
         self.jac_values_kept(x, v, false);
@@ -1399,13 +1427,17 @@ impl ipopt::Nlp for ElementNlp {
     fn jac_values_kept(&mut self, x: &[f64], v: &mut [f64], kept: bool) -> bool {
         let xs = self.physical(x);
         let finite = self.jac_values_at(&xs, v, kept && self.reuse_kept_jacobian);
-        self.xs = xs;
+        self.keep(xs);
         finite
     }
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
         let xs = self.physical(x);
         self.hess_values_at(&xs, sigma, lambda, v);
-        self.xs = xs;
+        self.keep(xs);
+    }
+    fn ipopt_point(&mut self, new_x: bool) {
+        self.from_ipopt = true;
+        self.same_point = !new_x;
     }
     fn intermediate(&mut self, info: &ipopt::IterInfo) -> bool {
         if self.convexify_on_inertia && self.convexified_at.is_none() && info.regularization > 0.0 {
