@@ -63,6 +63,11 @@ pub trait Nlp {
     }
     /// Hessian of sigma*f + sum lambda_k g_k, in the order of `hess_structure`.
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]);
+    /// [`Nlp::hess_values`], and whether all of them are finite.
+    fn hess_values_checked(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) -> bool {
+        self.hess_values(x, sigma, lambda, v);
+        all_finite(v)
+    }
     /// Ipopt's callbacks call this before each evaluation; `new_x` false: the point is that of
     /// Ipopt's previous evaluation, so work that depends on the point alone may be kept from
     /// it. A direct evaluation (not from Ipopt) comes without it and reuses nothing.
@@ -358,8 +363,7 @@ extern "C" fn cb_h(
             let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
             let l = unsafe { std::slice::from_raw_parts(lambda, m as usize) };
             let v = unsafe { std::slice::from_raw_parts_mut(values, nele as usize) };
-            c.nlp.hess_values(x, sigma, l, v);
-            all_finite(v)
+            c.nlp.hess_values_checked(x, sigma, l, v)
         }
     })
 }

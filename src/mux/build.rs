@@ -865,6 +865,27 @@ mod tests {
                 j.iter().chain(&h).chain(&g).map(|v| v.to_bits()).collect::<Vec<u64>>()
             };
             let reference = eval(&mut one.nlp);
+            // the Hessian written whole whatever the array held (no clearing pass): into NaNs,
+            // with multipliers that leave elements out (zero) and after the w v curvature is
+            // dropped, the values of a cleared array
+            for convex in [false, true] {
+                let mut lam0 = lam.clone();
+                lam0.iter_mut().step_by(3).for_each(|l| *l = 0.0);
+                let mut h = vec![f64::NAN; nh];
+                let mut b2 = build(&ens, &form);
+                b2.nlp.convexified_at = convex.then_some(0);
+                assert!(b2.nlp.hess_values_checked(&x, 0.7, &lam0, &mut h));
+                let mut h0 = vec![0.0; nh];
+                b2.nlp.hess_values(&x, 0.7, &lam0, &mut h0);
+                assert!(
+                    h.iter().zip(&h0).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{form:?} convex {convex}"
+                );
+                // a non-finite term is reported
+                let mut xn = x.clone();
+                xn.iter_mut().for_each(|v| *v = f64::NAN);
+                assert!(!b2.nlp.hess_values_checked(&xn, 0.7, &lam0, &mut h));
+            }
             for threads in [true, false] {
                 crate::par::enable(threads);
                 let mut two = build(&ens, &form);
