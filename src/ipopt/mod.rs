@@ -248,7 +248,7 @@ fn guard<F: FnOnce(&mut Ctx) -> bool>(ud: sys::UserDataPtr, f: F) -> sys::Bool {
 }
 
 /// Pass Ipopt's `new_x` on to the NLP.
-fn same_point(c: &mut Ctx, new_x: sys::Bool) {
+fn pass_new_x(c: &mut Ctx, new_x: sys::Bool) {
     c.nlp.ipopt_point(new_x != 0);
 }
 
@@ -260,7 +260,7 @@ pub(crate) fn all_finite(v: &[f64]) -> bool {
 
 extern "C" fn cb_f(n: sys::Index, x: *mut f64, new: sys::Bool, obj: *mut f64, ud: sys::UserDataPtr) -> sys::Bool {
     guard(ud, |c| {
-        same_point(c, new);
+        pass_new_x(c, new);
         // SAFETY: Ipopt passes arrays of the sizes it was given.
         let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
         let v = c.nlp.f(x);
@@ -271,7 +271,7 @@ extern "C" fn cb_f(n: sys::Index, x: *mut f64, new: sys::Bool, obj: *mut f64, ud
 
 extern "C" fn cb_grad_f(n: sys::Index, x: *mut f64, new: sys::Bool, g: *mut f64, ud: sys::UserDataPtr) -> sys::Bool {
     guard(ud, |c| {
-        same_point(c, new);
+        pass_new_x(c, new);
         let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
         let g = unsafe { std::slice::from_raw_parts_mut(g, n as usize) };
         c.nlp.grad_f(x, g);
@@ -288,7 +288,7 @@ extern "C" fn cb_g(
     ud: sys::UserDataPtr,
 ) -> sys::Bool {
     guard(ud, |c| {
-        same_point(c, new);
+        pass_new_x(c, new);
         let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
         let g = unsafe { std::slice::from_raw_parts_mut(g, m as usize) };
         c.nlp.g(x, g);
@@ -324,7 +324,7 @@ extern "C" fn cb_jac(
             write_structure(&r, &cc, irow, jcol, nele);
             true
         } else {
-            same_point(c, new);
+            pass_new_x(c, new);
             let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
             let v = unsafe { std::slice::from_raw_parts_mut(values, nele as usize) };
             // taken first: a call that fails or panics leaves the array half written
@@ -359,7 +359,7 @@ extern "C" fn cb_h(
             write_structure(&r, &cc, irow, jcol, nele);
             true
         } else {
-            same_point(c, new);
+            pass_new_x(c, new);
             let x = unsafe { std::slice::from_raw_parts(x, n as usize) };
             let l = unsafe { std::slice::from_raw_parts(lambda, m as usize) };
             let v = unsafe { std::slice::from_raw_parts_mut(values, nele as usize) };

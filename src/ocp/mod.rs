@@ -997,7 +997,7 @@ impl ElementNlp {
     /// The physical point x_i scale_i of Ipopt's scaled x, taken out of `self.xs` (put it back
     /// with [`ElementNlp::keep`] after the callback): each variable scaled once per callback,
     /// not once per element that reads it (the same product, so the same bits), and not at all
-    /// when Ipopt said the point is the previous one ([`ipopt::Nlp::same_point`]; measured,
+    /// when Ipopt said the point is the previous one ([`ipopt::Nlp::ipopt_point`]; measured,
     /// half of the callbacks at N = 1,170, each a pass over three arrays of n values).
     fn physical(&mut self, x: &[f64]) -> Vec<f64> {
         // the flags Ipopt's callback set are used up here, whatever happens next
