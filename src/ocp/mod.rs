@@ -536,13 +536,10 @@ pub struct ElementNlp {
     /// callback at the same point.
     xs: Vec<f64>,
     /// `xs` is the whole point of the last callback, which came from Ipopt and ran through
-    xs_whole: bool,
-    /// the next evaluation comes from Ipopt (see [`ipopt::Nlp::ipopt_point`]) ...
-    from_ipopt: bool,
-    /// ... and Ipopt said it is at the point of its previous one
-    same_point: bool,
-    /// the evaluation under way came from Ipopt
-    xs_from_ipopt: bool,
+    xs_reusable: bool,
+    /// Ipopt's `new_x` for the next evaluation (see [`ipopt::Nlp::ipopt_point`]); None for a
+    /// direct one
+    ipopt_new_x: Option<bool>,
     /// Use the models' closed-form state derivatives where they have them (default); false
     /// takes dual numbers everywhere (the tests compare the two).
     pub closed_form: bool,
@@ -929,10 +926,8 @@ impl Builder {
             hess_cols: hc,
             jac_const: None,
             xs: Vec::new(),
-            xs_whole: false,
-            from_ipopt: false,
-            same_point: false,
-            xs_from_ipopt: false,
+            xs_reusable: false,
+            ipopt_new_x: None,
             closed_form: true,
             on_iter: None,
             convexify_on_inertia: false,
@@ -995,28 +990,28 @@ impl ElementNlp {
         e.nv as usize
     }
     /// The physical point x_i scale_i of Ipopt's scaled x, taken out of `self.xs` (put it back
-    /// with [`ElementNlp::keep`] after the callback): each variable scaled once per callback,
-    /// not once per element that reads it (the same product, so the same bits), and not at all
-    /// when Ipopt said the point is the previous one ([`ipopt::Nlp::ipopt_point`]; measured,
-    /// half of the callbacks at N = 1,170, each a pass over three arrays of n values).
-    fn physical(&mut self, x: &[f64]) -> Vec<f64> {
-        // the flags Ipopt's callback set are used up here, whatever happens next
-        self.xs_from_ipopt = std::mem::take(&mut self.from_ipopt);
-        let reuse = std::mem::take(&mut self.same_point) && self.xs_from_ipopt && self.xs_whole;
-        // until it is put back whole
-        self.xs_whole = false;
+    /// with [`ElementNlp::keep`] after the callback), and whether the callback came from Ipopt:
+    /// each variable scaled once per callback, not once per element that reads it (the same
+    /// product, so the same bits), and not at all when Ipopt said the point is the previous
+    /// one ([`ipopt::Nlp::ipopt_point`]; counted, 76 of the paper satellites' 97 callbacks,
+    /// 296 of the vehicles' 375, each a pass over three arrays of n values).
+    fn physical(&mut self, x: &[f64]) -> (Vec<f64>, bool) {
+        // Ipopt's word is used up here, whatever happens next
+        let new_x = self.ipopt_new_x.take();
+        let reusable = std::mem::take(&mut self.xs_reusable);
+        let reuse = new_x == Some(false) && reusable;
         let mut xs = std::mem::take(&mut self.xs);
         if !reuse || xs.len() != x.len() {
             xs.clear();
             xs.extend(x.iter().zip(&self.scale).map(|(a, s)| a * s));
         }
-        xs
+        (xs, new_x.is_some())
     }
     /// Put back the point [`ElementNlp::physical`] took out, after a callback that ran through
     /// (reusable by the next one if this one came from Ipopt).
-    fn keep(&mut self, xs: Vec<f64>) {
+    fn keep(&mut self, xs: Vec<f64>, from_ipopt: bool) {
         self.xs = xs;
-        self.xs_whole = self.xs_from_ipopt;
+        self.xs_reusable = from_ipopt;
     }
     /// Physical objective (unscaled) at physical point x.
     pub fn objective_physical(&self, xp: &[f64]) -> f64 {
@@ -1060,7 +1055,6 @@ impl ElementNlp {
     }
     /// [`ElementNlp::jac_columns`] of the elements `els`.
     fn jac_columns_in<const NONLINEAR: bool>(&self, els: &[Element], x: &[f64], v: &mut Sink) {
-        let nonlinear = NONLINEAR;
         let mut y = [0.0; MAXV];
         let mut cols = [0usize; MAXV];
         let mut jx = [0.0; MAXR * MAXR];
@@ -1070,11 +1064,11 @@ impl ElementNlp {
         for e in els.iter().filter(|e| !e.objective) {
             let nv = e.nv as usize;
             let jvars = &self.jvars[e.j0 as usize..e.j0 as usize + e.nj as usize];
-            if nonlinear && let Some(b) = self.closed_dynamics_columns(e, jvars, x, &mut y, &mut jx, v) {
+            if NONLINEAR && let Some(b) = self.closed_dynamics_columns(e, jvars, x, &mut y, &mut jx, v) {
                 bad |= b;
                 continue;
             }
-            let nc = if nonlinear {
+            let nc = if NONLINEAR {
                 for (c, &k) in cols.iter_mut().zip(jvars) {
                     *c = k as usize;
                 }
@@ -1128,7 +1122,7 @@ impl ElementNlp {
                     plant,
                     ctrl: CtrlMap::Relaxed,
                 },
-            ) = (nonlinear, self.closed_form, self.kind(e))
+            ) = (NONLINEAR, self.closed_form, self.kind(e))
                 && let Some(bm) = self.input_b[*plant].as_deref()
             {
                 // relaxed control columns in closed form: u = w v enters as B u, so
@@ -1144,7 +1138,7 @@ impl ElementNlp {
                 }
                 nc = retain(&mut cols[..nc], |k| !(nx..=nx + nu).contains(&k));
             }
-            if let (false, true, Kind::Dynamics { plant, ctrl }) = (nonlinear, self.closed_form, self.kind(e))
+            if let (false, true, Kind::Dynamics { plant, ctrl }) = (NONLINEAR, self.closed_form, self.kind(e))
                 && let Some(bm) = self.input_b[*plant].as_deref()
             {
                 // the constant columns of a step: d(x_{t+1} - f)/dx_{t+1} = I and, for a direct
@@ -1308,10 +1302,10 @@ impl ElementNlp {
         // Columns of variables that enter linearly are constant (a dynamics row
         // x_{t+1,r} - f_r in x_{t+1}, controls through a constant input matrix, sums):
         // evaluated once, copied afterwards into an array that does not hold them yet (into
-        // Ipopt's own, once per solve: measured, the copy and a check of the whole array were
-        // half of this callback's time at N = 1,170, bound by memory traffic); only the
-        // nonlinear columns are evaluated at each call. The constants are finite (kept only
-        // then), so only the nonlinear values are checked.
+        // Ipopt's own, once per solve: measured at N = 1,170, leaving out the copy and a check
+        // of the whole array took this callback from 118-124 to 102 us a call, passes bound by
+        // memory traffic); only the nonlinear columns are evaluated at each call. The constants
+        // are finite (kept only then), so only the nonlinear values are checked.
         self.ensure_halves();
         let Some(c) = &self.jac_const else {
             self.constant_columns(x, v);
@@ -1406,38 +1400,37 @@ impl ipopt::Nlp for ElementNlp {
         self.hess_rows.len()
     }
     fn f(&mut self, x: &[f64]) -> f64 {
-        let xs = self.physical(x);
+        let (xs, ipopt) = self.physical(x);
         let r = self.f_at(&xs);
-        self.keep(xs);
+        self.keep(xs, ipopt);
         r
     }
     fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
-        let xs = self.physical(x);
+        let (xs, ipopt) = self.physical(x);
         self.grad_f_at(&xs, g);
-        self.keep(xs);
+        self.keep(xs, ipopt);
     }
     fn g(&mut self, x: &[f64], g: &mut [f64]) {
-        let xs = self.physical(x);
+        let (xs, ipopt) = self.physical(x);
         self.g_at(&xs, g);
-        self.keep(xs);
+        self.keep(xs, ipopt);
     }
     fn jac_values(&mut self, x: &[f64], v: &mut [f64]) {
         self.jac_values_kept(x, v, false);
     }
     fn jac_values_kept(&mut self, x: &[f64], v: &mut [f64], kept: bool) -> bool {
-        let xs = self.physical(x);
+        let (xs, ipopt) = self.physical(x);
         let finite = self.jac_values_at(&xs, v, kept && self.reuse_kept_jacobian);
-        self.keep(xs);
+        self.keep(xs, ipopt);
         finite
     }
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
-        let xs = self.physical(x);
+        let (xs, ipopt) = self.physical(x);
         self.hess_values_at(&xs, sigma, lambda, v);
-        self.keep(xs);
+        self.keep(xs, ipopt);
     }
     fn ipopt_point(&mut self, new_x: bool) {
-        self.from_ipopt = true;
-        self.same_point = !new_x;
+        self.ipopt_new_x = Some(new_x);
     }
     fn intermediate(&mut self, info: &ipopt::IterInfo) -> bool {
         if self.convexify_on_inertia && self.convexified_at.is_none() && info.regularization > 0.0 {
