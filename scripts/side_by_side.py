@@ -11,8 +11,9 @@ Modes (the default is series,interleaved):
                does); ratio of the medians and of the means
   interleaved  the two tools alternating, `rounds` pairs; ratio of the medians
   after        mux-ocp alone, right after: another mux-ocp run, `sleep 0.4` (the machine idle),
-               0.4 s of two busy Python processes, a CasADi run; medians. It shows how much of
-               the interleaved figure is the state the machine was left in, not the other tool
+               0.4 s of two busy Python processes, a process writing 64 MiB three times (the
+               caches filled with other data), a CasADi run; medians. It shows how much of the
+               interleaved figure is the state the machine was left in, not the other tool
   pages        what a fresh page of memory costs this process (4 MiB of anonymous memory
                mapped and written one byte per 4 KiB page), back to back and after 0.4 s idle:
                a run faults in about 1,300 pages (the `faults` column)
@@ -36,6 +37,8 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SWEEP = ("import ctypes\nn = 64 << 20\nb = (ctypes.c_char * n)()\n"
+         "for k in range(3):\n    ctypes.memset(b, k + 1, n)\n")
 BUSY = "import time\nt = time.time()\nwhile time.time() - t < 0.4: pass\n"
 # counts loop passes per 50 ms window for 4 s and prints them
 WINDOWS = """import time
@@ -166,6 +169,7 @@ def main():
                     "after mux-ocp": lambda: run(mux),
                     "after sleep 0.4 s": lambda: time.sleep(0.4),
                     "after 2 busy processes 0.4 s": busy_pair,
+                    "after a 64 MiB memory sweep": lambda: run([sys.executable, "-c", SWEEP]),
                     "after CasADi": lambda: run(cas),
                 }
                 r = {k: [] for k in before}
