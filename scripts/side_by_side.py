@@ -32,6 +32,7 @@ import os
 import re
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -107,7 +108,7 @@ def main():
     ap.add_argument("--bin", default=os.path.join(ROOT, "target", "release", "mux-ocp"),
                     help="the mux-ocp binary (default target/release/mux-ocp)")
     ap.add_argument("--mode", default="series,interleaved",
-                    help="comma-separated: series, interleaved, after (default series,interleaved)")
+                    help="comma-separated: series, interleaved, after, pages, cpu (default series,interleaved)")
     a = ap.parse_args()
     modes = [m for m in a.mode.split(",") if m]
     valid = ("series", "interleaved", "after", "pages", "cpu")
@@ -182,7 +183,6 @@ def main():
                 for k, v in r.items():
                     print(line(f"mux-ocp {k}", v))
         if "cpu" in modes:
-            import subprocess
             procs = [subprocess.Popen([sys.executable, "-c", WINDOWS], stdout=subprocess.PIPE, text=True)
                      for _ in range(os.cpu_count() or 1)]
             for k, p in enumerate(procs):
