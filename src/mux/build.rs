@@ -865,7 +865,7 @@ mod tests {
                 j.iter().chain(&h).chain(&g).map(|v| v.to_bits()).collect::<Vec<u64>>()
             };
             let reference = eval(&mut one.nlp);
-            // the Hessian written whole whatever the array held (no clearing pass): into NaNs,
+            // the Hessian written whole whatever the array held (it is cleared first): into NaNs,
             // with multipliers that leave elements out (zero) and after the w v curvature is
             // dropped, the values of a cleared array
             for convex in [false, true] {

@@ -198,7 +198,6 @@ pub fn z_map<T: Scalar>(u: &[T], nus: &[usize], m: usize) -> [T; 2] {
     z
 }
 
-/// Keep the entries of `cols` that pass `keep`, in order, at its front; returns how many.
 /// Row r of d(B u)/dk for a relaxed control u = w v (B nx x nu, row-major; the element's local
 /// values y hold x, v, w in that order): B_k w for a v column k, B v for the w column k.
 #[inline(always)]
@@ -210,6 +209,7 @@ fn relaxed_input_derivative(bm: &[f64], (nx, nu): (usize, usize), y: &[f64], r: 
     }
 }
 
+/// Keep the entries of `cols` that pass `keep`, in order, at its front; returns how many.
 fn retain(cols: &mut [usize], keep: impl Fn(usize) -> bool) -> usize {
     let mut kept = 0;
     for i in 0..cols.len() {
@@ -1013,6 +1013,14 @@ impl ElementNlp {
         self.xs = xs;
         self.xs_reusable = from_ipopt;
     }
+    /// A callback `f` at the physical point of Ipopt's x: [`ElementNlp::physical`], then
+    /// [`ElementNlp::keep`] (not reached when `f` panics, so nothing is reused after one).
+    fn at_point<R>(&mut self, x: &[f64], f: impl FnOnce(&mut Self, &[f64]) -> R) -> R {
+        let (xs, ipopt) = self.physical(x);
+        let r = f(self, &xs);
+        self.keep(xs, ipopt);
+        r
+    }
     /// Physical objective (unscaled) at physical point x.
     pub fn objective_physical(&self, xp: &[f64]) -> f64 {
         let mut s = 0.0;
@@ -1400,34 +1408,23 @@ impl ipopt::Nlp for ElementNlp {
         self.hess_rows.len()
     }
     fn f(&mut self, x: &[f64]) -> f64 {
-        let (xs, ipopt) = self.physical(x);
-        let r = self.f_at(&xs);
-        self.keep(xs, ipopt);
-        r
+        self.at_point(x, |nlp, xs| nlp.f_at(xs))
     }
     fn grad_f(&mut self, x: &[f64], g: &mut [f64]) {
-        let (xs, ipopt) = self.physical(x);
-        self.grad_f_at(&xs, g);
-        self.keep(xs, ipopt);
+        self.at_point(x, |nlp, xs| nlp.grad_f_at(xs, g))
     }
     fn g(&mut self, x: &[f64], g: &mut [f64]) {
-        let (xs, ipopt) = self.physical(x);
-        self.g_at(&xs, g);
-        self.keep(xs, ipopt);
+        self.at_point(x, |nlp, xs| nlp.g_at(xs, g))
     }
     fn jac_values(&mut self, x: &[f64], v: &mut [f64]) {
         self.jac_values_kept(x, v, false);
     }
     fn jac_values_kept(&mut self, x: &[f64], v: &mut [f64], kept: bool) -> bool {
-        let (xs, ipopt) = self.physical(x);
-        let finite = self.jac_values_at(&xs, v, kept && self.reuse_kept_jacobian);
-        self.keep(xs, ipopt);
-        finite
+        let kept = kept && self.reuse_kept_jacobian;
+        self.at_point(x, |nlp, xs| nlp.jac_values_at(xs, v, kept))
     }
     fn hess_values(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
-        let (xs, ipopt) = self.physical(x);
-        self.hess_values_at(&xs, sigma, lambda, v);
-        self.keep(xs, ipopt);
+        self.at_point(x, |nlp, xs| nlp.hess_values_at(xs, sigma, lambda, v))
     }
     fn ipopt_point(&mut self, new_x: bool) {
         self.ipopt_new_x = Some(new_x);
