@@ -3,7 +3,7 @@
 //! Ipopt itself (and the C++ runtime it needs) is linked statically when Debian's archives are
 //! there (`libipopt.a` from coinor-libipopt-dev, `libstdc++.a` from the compiler), its
 //! dependencies (MUMPS, LAPACK, BLAS, the Fortran runtime) dynamically. Measured against linking
-//! `libipopt.so` (README, "Speed at scale"): `mux-ocp --version` 3.9 -> 2.9 ms, and the static
+//! `libipopt.so` (docs/speed.md, "`ldl` itself"): `mux-ocp --version` 3.9 -> 2.9 ms, and the static
 //! link lets Ipopt's `getrusage` calls go to [`src/ipopt/clock.rs`] (`--wrap`), about 5,900
 //! system calls fewer per small solve. Without the archives it links `libipopt.so` as before.
 //!

@@ -296,9 +296,9 @@ fn ipopt_options(ens: &Ensemble, time_limit: Option<f64>) -> Result<Vec<(String,
     if s.uses_ldl(ens.plants.len()) {
         o.push(("linear_solver".into(), OptValue::Str(crate::ipopt::LDL.into())));
     } else {
-        // MUMPS ordering, chosen from measurements (README, benchmark): QAMD keeps the time
-        // per iteration linear in N for small fleets, where MUMPS' automatic choice grows
-        // superlinearly; from 5 plants on, the automatic choice is several times faster
+        // MUMPS ordering, chosen from measurements (docs/speed.md, "The MUMPS run"): QAMD keeps
+        // the time per iteration linear in N for small fleets, where MUMPS' automatic choice
+        // grows superlinearly; from 5 plants on, the automatic choice is several times faster
         let small = ens.plants.len() <= crate::mux::pipeline::MUMPS_SMALL_FLEET;
         o.push(("mumps_pivot_order".into(), OptValue::Int(if small { 6 } else { 7 })));
     }

@@ -81,7 +81,7 @@ pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
 /// Writes floats in their shortest exact (round-trip) form: `0` for zero, otherwise the `ryu`
 /// crate's digits (`1.058e-5`, `45.0`; `NaN`, `inf`, `-inf` as Rust writes them). About 5x
 /// fewer instructions than `format!("{v}")` with its allocation per number (callgrind, the
-/// paper satellites' two CSV files: README, "Speed at scale").
+/// paper satellites' two CSV files: docs/speed.md, "`ldl` itself").
 #[derive(Default)]
 pub struct Num {
     buf: ryu::Buffer,

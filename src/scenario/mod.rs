@@ -167,11 +167,12 @@ pub enum LinearSolver {
 }
 
 impl LinearSolver {
-    /// `auto` picks `ldl` up to this many plants. Measured (pipeline runs, README): every
-    /// shipped scenario, every 1-4 plant template and fleets of 2, 4 and 8 satellites make the
-    /// same (or fewer) Ipopt iterations with `ldl`, 1.3-6x faster; the fleet of 16 satellites
-    /// makes 124 relaxation iterations with it against 17 with MUMPS (both agree to iteration
-    /// 16, then the two factorizations see the inertia of a nearly singular matrix differently).
+    /// `auto` picks `ldl` up to this many plants. Measured (pipeline runs, docs/speed.md, "The
+    /// KKT solver"): every shipped scenario, every 1-4 plant template and fleets of 2, 4 and 8
+    /// satellites make the same (or fewer) Ipopt iterations with `ldl`, 1.3-6x faster; the fleet
+    /// of 16 satellites makes 124 relaxation iterations with it against 17 with MUMPS (both
+    /// agree to iteration 16, then the two factorizations see the inertia of a nearly singular
+    /// matrix differently).
     pub const LDL_MAX_PLANTS: usize = 8;
 
     /// The solver actually used for an ensemble of `plants` plants.
