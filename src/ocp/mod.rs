@@ -1242,7 +1242,8 @@ impl ElementNlp {
         }
         Some(bad)
     }
-    /// Jacobian in triplets (rows, cols) and gradient, at scaled x.
+    /// The Jacobian's pattern (rows, cols), borrowed: [`ipopt::Nlp::jac_structure`] without the
+    /// `Cow`, for a caller that evaluates the values first.
     pub fn jac_triplets(&self) -> (&[usize], &[usize]) {
         (&self.jac_rows, &self.jac_cols)
     }

@@ -296,10 +296,9 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
     let m = b.nlp.m();
     let mut grad = vec![0.0; n];
     b.nlp.grad_f(&x, &mut grad);
-    let (jr, jc) = b.nlp.jac_structure();
-    let (jr, jc) = (jr.into_owned(), jc.into_owned());
-    let mut jv = vec![0.0; jr.len()];
+    let mut jv = vec![0.0; b.nlp.jac_nnz()];
     b.nlp.jac_values(&x, &mut jv);
+    let (jr, jc) = b.nlp.jac_triplets();
     let mut cols: Vec<Vec<(usize, f64)>> = vec![vec![]; n];
     for k in 0..jr.len() {
         cols[jc[k]].push((jr[k], jv[k]));
