@@ -8,9 +8,13 @@
 //! delayed pivots and a multifrontal machinery that, on these small-front banded matrices, costs
 //! far more than the arithmetic. Here the pivots are decided up front instead:
 //!
-//! 1. every multiplier row is paired with a primal column of its Jacobian row (a maximum
-//!    matching that prefers the largest |J_ij|), and the pair becomes one 2x2 block; a 2x2 pivot
-//!    `[a b; b c]` with `b = J_ij != 0` is nonsingular whatever `a` and `c` are;
+//! 1. every multiplier row is paired with a primal column of its Jacobian row, and the pair
+//!    becomes one 2x2 block; a 2x2 pivot `[a b; b c]` with `b = J_ij != 0` is nonsingular
+//!    whatever `a` and `c` are, but it divides by `b`, so the pairing is a maximum matching whose
+//!    weakest coupling |J_ij| (relative to the largest in its row and in its column) is as large
+//!    as a ladder of levels allows ([`Matching`]); pairing rows greedily one after the other
+//!    instead left some rows only a coupling of 1e-11, which grew L to 1e25-1e40 on the
+//!    satellite pair at N = 10,000 and cost every iteration an extra refinement;
 //! 2. the blocks (pairs and remaining singletons) are ordered by approximate minimum degree on the
 //!    compressed graph (the `amd` crate), and from `SPLIT_MIN_BLOCKS` on the order is cut in
 //!    two parts with no entry of L between them plus the separator after both (a level-set
@@ -214,7 +218,8 @@ impl Kkt {
         self.numeric(vals, vmax, has_avx())
     }
 
-    /// Pair multiplier rows with primal columns (maximum matching, largest |value| first).
+    /// Pair multiplier rows with primal columns: a maximum matching whose smallest relative
+    /// coupling is as large as the ladder [`PAIR_LEVELS`] allows (see [`Matching`]).
     #[inline(never)]
     fn pairs(&self, vals: &[f64]) -> Vec<u32> {
         let (n, np) = (self.n, self.n_primal);
@@ -231,68 +236,30 @@ impl Kkt {
         }
         let mut cand = vec![(0u32, 0.0f64); cnt[n - np]];
         let mut fill = cnt.clone();
+        let mut row_max = vec![0.0f64; n - np];
+        let mut col_max = vec![0.0f64; np];
         for ((&r, &c), &v) in self.rows.iter().zip(&self.cols).zip(vals) {
             let (hi, lo) = (r.max(c) as usize, r.min(c) as usize);
             if hi >= np && lo < np {
-                cand[fill[hi - np]] = (lo as u32, v.abs());
+                let a = v.abs();
+                cand[fill[hi - np]] = (lo as u32, a);
                 fill[hi - np] += 1;
+                row_max[hi - np] = row_max[hi - np].max(a);
+                col_max[lo] = col_max[lo].max(a);
             }
         }
+        // each candidate's weight: its |value| relative to the largest in its multiplier row
+        // and in its primal column (the coupling a 2x2 pivot divides by, in the scale of the
+        // entries it eliminates), largest first
         for d in 0..n - np {
-            cand[cnt[d]..cnt[d + 1]].sort_unstable_by(|a, b| b.1.total_cmp(&a.1));
+            let (rm, list) = (row_max[d], &mut cand[cnt[d]..cnt[d + 1]]);
+            for e in list.iter_mut() {
+                let cm = col_max[e.0 as usize];
+                e.1 = if e.1 > 0.0 { (e.1 / rm).min(e.1 / cm) } else { 0.0 };
+            }
+            list.sort_unstable_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         }
-        // mate[primal] = multiplier row (absolute index) or NONE
-        let mut mate = vec![NONE; np];
-        let mut mate_d = vec![NONE; n - np];
-        for d in 0..n - np {
-            if let Some(&(c, _)) = cand[cnt[d]..cnt[d + 1]]
-                .iter()
-                .find(|&&(c, v)| v > 0.0 && mate[c as usize] == NONE)
-            {
-                mate[c as usize] = (np + d) as u32;
-                mate_d[d] = c;
-            }
-        }
-        // augmenting paths for the rows greedy left unmatched (iterative depth-first search)
-        let mut seen = vec![usize::MAX; np];
-        for d0 in 0..n - np {
-            if mate_d[d0] != NONE {
-                continue;
-            }
-            // stack of (multiplier row, next candidate index)
-            let mut stack: Vec<(usize, usize)> = vec![(d0, cnt[d0])];
-            let mut via: Vec<u32> = Vec::new();
-            let mut found = false;
-            while let Some(&mut (d, ref mut k)) = stack.last_mut() {
-                if *k == cnt[d + 1] {
-                    stack.pop();
-                    via.pop();
-                    continue;
-                }
-                let (c, v) = cand[*k];
-                *k += 1;
-                if v == 0.0 || seen[c as usize] == d0 {
-                    continue;
-                }
-                seen[c as usize] = d0;
-                via.push(c);
-                let owner = mate[c as usize];
-                if owner == NONE {
-                    found = true;
-                    break;
-                }
-                let od = owner as usize - np;
-                stack.push((od, cnt[od]));
-            }
-            if found {
-                // flip the path: stack[i].0 takes via[i]
-                for (&(d, _), &c) in stack.iter().zip(&via) {
-                    mate[c as usize] = (np + d) as u32;
-                    mate_d[d] = c;
-                }
-            }
-        }
-        mate
+        Matching::bottleneck(np, &cnt, &cand)
     }
 
     #[inline(never)]
@@ -679,6 +646,107 @@ impl Kkt {
             };
             crate::par::join(|| part(x0, 0), || part(x1, c0));
         }
+    }
+}
+
+/// The relative couplings a pairing tries to keep every pair at or above, best first; after
+/// the last one, any nonzero coupling.
+const PAIR_LEVELS: [f64; 8] = [0.5, 0.1, 1e-2, 1e-3, 1e-4, 1e-6, 1e-8, 1e-10];
+
+/// A matching of multiplier rows with primal columns, grown level by level.
+struct Matching<'a> {
+    np: usize,
+    /// candidates of multiplier row d: `cand[cnt[d]..cnt[d + 1]]`, (primal column, relative
+    /// weight), largest weight first
+    cnt: &'a [usize],
+    cand: &'a [(u32, f64)],
+    /// per primal column: its multiplier row (absolute index) or NONE
+    mate: Vec<u32>,
+    /// per multiplier row: its primal column or NONE
+    mate_d: Vec<u32>,
+    /// the search that last visited each column
+    seen: Vec<u32>,
+    search: u32,
+}
+
+impl<'a> Matching<'a> {
+    /// A maximum matching whose smallest weight is as high as the ladder allows: the rows are
+    /// matched greedily through candidates of the first level, then the levels are lowered one
+    /// by one, each time looking for augmenting paths (through candidates at or above it) from
+    /// the rows still unmatched, and from the rows that had none only at the end, with any
+    /// nonzero weight. A row that finds no path at the end has no partner in any maximum
+    /// matching of this pattern. Returns `mate` (per primal column).
+    fn bottleneck(np: usize, cnt: &'a [usize], cand: &'a [(u32, f64)]) -> Vec<u32> {
+        let nd = cnt.len() - 1;
+        let mut m = Matching {
+            np,
+            cnt,
+            cand,
+            mate: vec![NONE; np],
+            mate_d: vec![NONE; nd],
+            seen: vec![u32::MAX; np],
+            search: 0,
+        };
+        let top = PAIR_LEVELS[0];
+        for d in 0..nd {
+            if let Some(&(c, _)) = cand[cnt[d]..cnt[d + 1]]
+                .iter()
+                .take_while(|e| e.1 >= top)
+                .find(|e| m.mate[e.0 as usize] == NONE)
+            {
+                m.mate[c as usize] = (np + d) as u32;
+                m.mate_d[d] = c;
+            }
+        }
+        let mut open: Vec<usize> = (0..nd)
+            .filter(|&d| m.mate_d[d] == NONE && cand[cnt[d]..cnt[d + 1]].iter().any(|e| e.1 > 0.0))
+            .collect();
+        for &t in PAIR_LEVELS.iter().chain(&[0.0]) {
+            open.retain(|&d0| !m.augment(d0, t));
+            if open.is_empty() {
+                break;
+            }
+        }
+        m.mate
+    }
+
+    /// Look for an augmenting path from the unmatched row `d0` through candidates of weight at
+    /// least `t` and above zero (iterative depth-first search) and flip it: whether one was
+    /// found.
+    fn augment(&mut self, d0: usize, t: f64) -> bool {
+        let (np, cnt, cand) = (self.np, self.cnt, self.cand);
+        self.search += 1;
+        let search = self.search;
+        // stack of (multiplier row, next candidate index)
+        let mut stack: Vec<(usize, usize)> = vec![(d0, cnt[d0])];
+        let mut via: Vec<u32> = Vec::new();
+        while let Some(&mut (d, ref mut k)) = stack.last_mut() {
+            // (the candidates below t, and those of weight zero, come last)
+            if *k == cnt[d + 1] || cand[*k].1 < t || cand[*k].1 == 0.0 {
+                stack.pop();
+                via.pop();
+                continue;
+            }
+            let (c, _) = cand[*k];
+            *k += 1;
+            if self.seen[c as usize] == search {
+                continue;
+            }
+            self.seen[c as usize] = search;
+            via.push(c);
+            let owner = self.mate[c as usize];
+            if owner == NONE {
+                // flip the path: stack[i].0 takes via[i]
+                for (&(d, _), &c) in stack.iter().zip(&via) {
+                    self.mate[c as usize] = (np + d) as u32;
+                    self.mate_d[d] = c;
+                }
+                return true;
+            }
+            let od = owner as usize - np;
+            stack.push((od, cnt[od]));
+        }
+        false
     }
 }
 
@@ -1652,6 +1720,66 @@ mod tests {
             let res = (&a * &x - &rhs).amax() / (a.amax() * x.amax() + rhs.amax());
             assert!(res < 1e-14, "seed {seed}: relative residual {res}");
         }
+    }
+
+    /// Row by row, the first multiplier row would take column a (its first coupling of the
+    /// largest size) and leave the second only column c, through a coupling of 1e-11: the 2x2
+    /// pivot [1 1e-11; 1e-11 0] then grows L by 1e11 and a solve loses about 11 digits. The
+    /// levels pair the first row with b and the second with a instead, and the solve is exact
+    /// to rounding.
+    #[test]
+    fn pairs_avoid_a_tiny_coupling_when_a_maximum_matching_can() {
+        // primal a, b, c (0, 1, 2), multiplier rows r0 = 3: a + b, r1 = 4: a + 1e-11 c
+        let (n, np) = (5, 3);
+        let mut a = DMatrix::zeros(n, n);
+        for (i, j, v) in [
+            (0, 0, 1.0),
+            (1, 1, 2.0),
+            (2, 2, 3.0),
+            (3, 0, 1.0),
+            (3, 1, 1.0),
+            (4, 0, 1.0),
+            (4, 2, 1e-11),
+        ] {
+            a[(i, j)] = v;
+            a[(j, i)] = v;
+        }
+        let (mut ri, mut ci, mut v) = (vec![], vec![], vec![]);
+        for j in 0..n {
+            for i in j..n {
+                if a[(i, j)] != 0.0 || i == j {
+                    ri.push(i as u32);
+                    ci.push(j as u32);
+                    v.push(a[(i, j)]);
+                }
+            }
+        }
+        let mut k = Kkt::new(n, np, ri, ci).unwrap();
+        assert_eq!(k.pairs(&v), vec![4, 3, NONE]);
+        let st = k.factor(&v).unwrap();
+        assert_eq!(st.perturbed, 0);
+        let eig = a.clone().symmetric_eigen();
+        assert_eq!(st.negative, eig.eigenvalues.iter().filter(|&&e| e < 0.0).count());
+        let rhs = DVector::from_vec(vec![1.0, -2.0, 0.5, 3.0, -1.0]);
+        let mut x = rhs.as_slice().to_vec();
+        k.solve(&mut x);
+        let x = DVector::from_vec(x);
+        let res = (&a * &x - &rhs).amax() / (a.amax() * x.amax() + rhs.amax());
+        assert!(res < 1e-15, "relative residual {res}");
+    }
+
+    /// Two multiplier rows that share their only column: a maximum matching pairs one of them
+    /// and leaves the other alone at every level (it becomes a 1x1 block), and the rows
+    /// with a partner of their own still get it.
+    #[test]
+    fn a_row_without_a_partner_stays_unmatched_and_the_others_are_paired() {
+        // primal a, b (0, 1); multiplier rows 2: a, 3: a, 4: b (tiny, but its only partner)
+        let (ri, ci) = (vec![0, 1, 2, 3, 4, 2, 3, 4], vec![0, 1, 2, 3, 4, 0, 0, 1]);
+        let v = vec![1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1e-9];
+        let k = Kkt::new(5, 2, ri, ci).unwrap();
+        let mate = k.pairs(&v);
+        assert!(mate[0] == 2 || mate[0] == 3, "{mate:?}");
+        assert_eq!(mate[1], 4);
     }
 
     /// The AVX and the portable forms of the factorization and the solve give the same bits
