@@ -11,10 +11,10 @@
 //! 1. every multiplier row is paired with a primal column of its Jacobian row, and the pair
 //!    becomes one 2x2 block; a 2x2 pivot `[a b; b c]` with `b = J_ij != 0` is nonsingular
 //!    whatever `a` and `c` are, but it divides by `b`, so the pairing is a maximum matching whose
-//!    weakest coupling |J_ij| (relative to the largest in its row and in its column) is as large
-//!    as a ladder of levels allows ([`Matching`]); pairing rows greedily one after the other
-//!    instead left some rows only a coupling of 1e-11, which grew L to 1e25-1e40 on the
-//!    satellite pair at N = 10,000 and cost every iteration an extra refinement;
+//!    weakest coupling |J_ij| (relative to the largest in its row and in its column) is within a
+//!    factor of ten of the largest possible ([`Matching::bottleneck`]); pairing rows greedily one
+//!    after the other instead left some rows only a coupling of 1e-11, which grew L to
+//!    1e25-1e40 on the satellite pair at N = 10,000 and cost every iteration a refinement;
 //! 2. the blocks (pairs and remaining singletons) are ordered by approximate minimum degree on the
 //!    compressed graph (the `amd` crate), and from `SPLIT_MIN_BLOCKS` on the order is cut in
 //!    two parts with no entry of L between them plus the separator after both (a level-set
@@ -219,7 +219,7 @@ impl Kkt {
     }
 
     /// Pair multiplier rows with primal columns: a maximum matching whose smallest relative
-    /// coupling is as large as the ladder [`PAIR_LEVELS`] allows (see [`Matching`]).
+    /// coupling is within a factor of ten of the largest possible ([`Matching::bottleneck`]).
     #[inline(never)]
     fn pairs(&self, vals: &[f64]) -> Vec<u32> {
         let (n, np) = (self.n, self.n_primal);
@@ -649,11 +649,13 @@ impl Kkt {
     }
 }
 
-/// The relative couplings a pairing tries to keep every pair at or above, best first; after
-/// the last one, any nonzero coupling.
-const PAIR_LEVELS: [f64; 8] = [0.5, 0.1, 1e-2, 1e-3, 1e-4, 1e-6, 1e-8, 1e-10];
+/// The relative coupling the greedy start of a pairing takes (see [`Matching::bottleneck`]).
+const PAIR_TOP: f64 = 0.5;
 
-/// A matching of multiplier rows with primal columns, grown level by level.
+/// Threshold rounds of a pairing before the rest of its rows take any nonzero coupling.
+const PAIR_ROUNDS: usize = 16;
+
+/// A matching of multiplier rows with primal columns, grown by lowering a threshold.
 struct Matching<'a> {
     np: usize,
     /// candidates of multiplier row d: `cand[cnt[d]..cnt[d + 1]]`, (primal column, relative
@@ -667,15 +669,20 @@ struct Matching<'a> {
     /// the search that last visited each column
     seen: Vec<u32>,
     search: u32,
+    /// the largest nonzero weight below the threshold that the searches of this round met
+    below: f64,
 }
 
 impl<'a> Matching<'a> {
-    /// A maximum matching whose smallest weight is as high as the ladder allows: the rows are
-    /// matched greedily through candidates of the first level, then the levels are lowered one
-    /// by one, each time looking for augmenting paths (through candidates at or above it) from
-    /// the rows still unmatched, and from the rows that had none only at the end, with any
-    /// nonzero weight. A row that finds no path at the end has no partner in any maximum
-    /// matching of this pattern. Returns `mate` (per primal column).
+    /// A maximum matching whose smallest weight is within a factor of ten of the largest
+    /// possible (a bottleneck matching): the rows are matched greedily through candidates of
+    /// weight [`PAIR_TOP`] or more, then, round by round, the rows still unmatched look for
+    /// augmenting paths through candidates at or above a threshold. A round's failed searches
+    /// meet candidates below it; a path for any of their rows must use one of those, so no
+    /// maximum matching's smallest weight exceeds the largest of them, and the next threshold
+    /// is the power of ten at or below it. After [`PAIR_ROUNDS`] rounds the rows left take any
+    /// nonzero weight; a row that then finds no path has no partner in any maximum matching of
+    /// this pattern (it becomes a 1x1 block). Returns `mate` (per primal column).
     fn bottleneck(np: usize, cnt: &'a [usize], cand: &'a [(u32, f64)]) -> Vec<u32> {
         let nd = cnt.len() - 1;
         let mut m = Matching {
@@ -686,12 +693,12 @@ impl<'a> Matching<'a> {
             mate_d: vec![NONE; nd],
             seen: vec![u32::MAX; np],
             search: 0,
+            below: 0.0,
         };
-        let top = PAIR_LEVELS[0];
         for d in 0..nd {
             if let Some(&(c, _)) = cand[cnt[d]..cnt[d + 1]]
                 .iter()
-                .take_while(|e| e.1 >= top)
+                .take_while(|e| e.1 >= PAIR_TOP)
                 .find(|e| m.mate[e.0 as usize] == NONE)
             {
                 m.mate[c as usize] = (np + d) as u32;
@@ -701,21 +708,35 @@ impl<'a> Matching<'a> {
         let mut open: Vec<usize> = (0..nd)
             .filter(|&d| m.mate_d[d] == NONE && cand[cnt[d]..cnt[d + 1]].iter().any(|e| e.1 > 0.0))
             .collect();
-        for &t in PAIR_LEVELS.iter().chain(&[0.0]) {
-            open.retain(|&d0| !m.augment(d0, t));
+        let mut t = PAIR_TOP;
+        for round in 0..=PAIR_ROUNDS {
             if open.is_empty() {
                 break;
             }
+            if round == PAIR_ROUNDS {
+                t = 0.0;
+            }
+            // the columns a failed search visited lead to no free column while the matching
+            // stays as it is: their marks stand until a path is flipped (`search` moves on)
+            m.search += 1;
+            m.below = 0.0;
+            open.retain(|&d0| !m.augment(d0, t));
+            if m.below == 0.0 {
+                // no candidate below the threshold was met: the rows left have no path at all
+                break;
+            }
+            // the next threshold: the power of ten at or below the largest weight met (a
+            // threshold per weight met could take a round for each of many close weights)
+            t = 10f64.powi(m.below.log10().floor() as i32);
         }
         m.mate
     }
 
     /// Look for an augmenting path from the unmatched row `d0` through candidates of weight at
     /// least `t` and above zero (iterative depth-first search) and flip it: whether one was
-    /// found.
+    /// found. Columns marked with the current `search` are not visited again.
     fn augment(&mut self, d0: usize, t: f64) -> bool {
         let (np, cnt, cand) = (self.np, self.cnt, self.cand);
-        self.search += 1;
         let search = self.search;
         // stack of (multiplier row, next candidate index)
         let mut stack: Vec<(usize, usize)> = vec![(d0, cnt[d0])];
@@ -723,6 +744,9 @@ impl<'a> Matching<'a> {
         while let Some(&mut (d, ref mut k)) = stack.last_mut() {
             // (the candidates below t, and those of weight zero, come last)
             if *k == cnt[d + 1] || cand[*k].1 < t || cand[*k].1 == 0.0 {
+                if *k < cnt[d + 1] && cand[*k].1 > self.below {
+                    self.below = cand[*k].1;
+                }
                 stack.pop();
                 via.pop();
                 continue;
@@ -741,6 +765,7 @@ impl<'a> Matching<'a> {
                     self.mate[c as usize] = (np + d) as u32;
                     self.mate_d[d] = c;
                 }
+                self.search += 1;
                 return true;
             }
             let od = owner as usize - np;
