@@ -390,7 +390,7 @@ fn main() {
         return;
     }
     if linearity_only {
-        linearity(&bin, &dir, 3);
+        linearity(&bin, &dir, 5);
         let _ = std::fs::remove_dir_all(&dir);
         return;
     }
@@ -501,7 +501,7 @@ fn main() {
         }
     }
     if !quick && !floor_only {
-        linearity(&bin, &dir, 3);
+        linearity(&bin, &dir, 5);
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
