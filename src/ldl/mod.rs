@@ -1712,10 +1712,17 @@ mod tests {
                 }
             }
         }
+        let (ri, ci, v) = lower_triplets(&a);
+        (ri, ci, v, np, a)
+    }
+
+    /// The lower triangle of `a` as triplets: its nonzeros and every diagonal entry (each is in
+    /// Ipopt's pattern, zero or not).
+    fn lower_triplets(a: &DMatrix<f64>) -> (Vec<u32>, Vec<u32>, Vec<f64>) {
+        let n = a.nrows();
         let (mut ri, mut ci, mut v) = (vec![], vec![], vec![]);
         for j in 0..n {
             for i in j..n {
-                // every diagonal entry is in Ipopt's pattern, zero or not
                 if a[(i, j)] != 0.0 || i == j {
                     ri.push(i as u32);
                     ci.push(j as u32);
@@ -1723,7 +1730,23 @@ mod tests {
                 }
             }
         }
-        (ri, ci, v, np, a)
+        (ri, ci, v)
+    }
+
+    /// Factor `k` with the values `v` of the dense `a` and check it against `a`: no pivot
+    /// perturbed, the inertia of a dense eigendecomposition, and a solve of `rhs` whose
+    /// relative residual is below `tol`.
+    fn assert_solves_like_dense(k: &mut Kkt, v: &[f64], a: &DMatrix<f64>, rhs: &DVector<f64>, tol: f64, case: &str) {
+        let st = k.factor(v).unwrap();
+        assert_eq!(st.perturbed, 0, "{case}");
+        let eig = a.clone().symmetric_eigen();
+        let neg = eig.eigenvalues.iter().filter(|&&e| e < 0.0).count();
+        assert_eq!(st.negative, neg, "{case}");
+        let mut x = rhs.as_slice().to_vec();
+        k.solve(&mut x);
+        let x = DVector::from_vec(x);
+        let res = (a * &x - rhs).amax() / (a.amax() * x.amax() + rhs.amax());
+        assert!(res < tol, "{case}: relative residual {res}");
     }
 
     #[test]
@@ -1732,26 +1755,17 @@ mod tests {
             let (ri, ci, v, np, a) = kkt(6 + seed as usize, seed * 7919);
             let n = a.nrows();
             let mut k = Kkt::new(n, np, ri, ci).unwrap();
-            let st = k.factor(&v).unwrap();
-            assert_eq!(st.perturbed, 0, "seed {seed}");
-            let eig = a.clone().symmetric_eigen();
-            let neg = eig.eigenvalues.iter().filter(|&&e| e < 0.0).count();
-            assert_eq!(st.negative, neg, "seed {seed}");
             let mut rng = Rng(seed);
             let rhs = DVector::from_fn(n, |_, _| rng.next() - 0.5);
-            let mut x = rhs.as_slice().to_vec();
-            k.solve(&mut x);
-            let x = DVector::from_vec(x);
-            let res = (&a * &x - &rhs).amax() / (a.amax() * x.amax() + rhs.amax());
-            assert!(res < 1e-14, "seed {seed}: relative residual {res}");
+            assert_solves_like_dense(&mut k, &v, &a, &rhs, 1e-14, &format!("seed {seed}"));
         }
     }
 
     /// Row by row, the first multiplier row would take column a (its first coupling of the
     /// largest size) and leave the second only column c, through a coupling of 1e-11: the 2x2
-    /// pivot [1 1e-11; 1e-11 0] then grows L by 1e11 and a solve loses about 11 digits. The
-    /// levels pair the first row with b and the second with a instead, and the solve is exact
-    /// to rounding.
+    /// pivot [1 1e-11; 1e-11 0] then grows L by 1e11 and a solve's relative residual is 0.36.
+    /// The bottleneck matching pairs the first row with b and the second with a instead, and
+    /// the solve is exact to rounding.
     #[test]
     fn pairs_avoid_a_tiny_coupling_when_a_maximum_matching_can() {
         // primal a, b, c (0, 1, 2), multiplier rows r0 = 3: a + b, r1 = 4: a + 1e-11 c
@@ -1769,28 +1783,11 @@ mod tests {
             a[(i, j)] = v;
             a[(j, i)] = v;
         }
-        let (mut ri, mut ci, mut v) = (vec![], vec![], vec![]);
-        for j in 0..n {
-            for i in j..n {
-                if a[(i, j)] != 0.0 || i == j {
-                    ri.push(i as u32);
-                    ci.push(j as u32);
-                    v.push(a[(i, j)]);
-                }
-            }
-        }
+        let (ri, ci, v) = lower_triplets(&a);
         let mut k = Kkt::new(n, np, ri, ci).unwrap();
         assert_eq!(k.pairs(&v), vec![4, 3, NONE]);
-        let st = k.factor(&v).unwrap();
-        assert_eq!(st.perturbed, 0);
-        let eig = a.clone().symmetric_eigen();
-        assert_eq!(st.negative, eig.eigenvalues.iter().filter(|&&e| e < 0.0).count());
         let rhs = DVector::from_vec(vec![1.0, -2.0, 0.5, 3.0, -1.0]);
-        let mut x = rhs.as_slice().to_vec();
-        k.solve(&mut x);
-        let x = DVector::from_vec(x);
-        let res = (&a * &x - &rhs).amax() / (a.amax() * x.amax() + rhs.amax());
-        assert!(res < 1e-15, "relative residual {res}");
+        assert_solves_like_dense(&mut k, &v, &a, &rhs, 1e-15, "tiny coupling");
     }
 
     /// Two multiplier rows that share their only column: a maximum matching pairs one of them
