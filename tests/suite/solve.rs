@@ -341,6 +341,25 @@ fn ldl_and_mumps_take_the_same_path_on_the_shipped_scenarios() {
     }
 }
 
+/// `ldl`'s solves are accurate enough that Ipopt refines none of the relaxation's steps on the
+/// satellite pair at N = 3,000: one solve for the initial multipliers and two per iteration
+/// (the adaptive barrier rule's probe and the step). With the multiplier rows paired one after
+/// the other, some pairs divided by couplings of 1e-11 and Ipopt refined the last 10 steps
+/// (45 solves for 17 iterations).
+#[test]
+fn ldl_relaxation_steps_need_no_refinement_on_a_long_horizon() {
+    let t = Tmp::new("refine");
+    let text = std::fs::read_to_string(scenario("two_satellites.toml"))
+        .unwrap()
+        .replace("step = 0.1", "step = 0.039")
+        .replace("duration = 117.0", "steps = 3000");
+    let ph = relax_phase(&t, "pair_3000", &text);
+    let it = ph["iterations"].as_u64().unwrap();
+    let c = &ph["ldl"];
+    assert_eq!(c["perturbed_pivots"], 0, "{c}");
+    assert_eq!(c["solves"].as_u64().unwrap(), 2 * it + 1, "{it} iterations: {c}");
+}
+
 /// `--no-improve` and `[solver] improve = false` give the paper's three phases: relax, round,
 /// schedule; the default adds the improvement rounds.
 #[test]
