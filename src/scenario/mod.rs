@@ -168,11 +168,12 @@ pub enum LinearSolver {
 
 impl LinearSolver {
     /// `auto` picks `ldl` up to this many plants. Measured (pipeline runs, docs/speed.md, "The
-    /// KKT solver"): every shipped scenario, every 1-4 plant template and fleets of 2, 4 and 8
-    /// satellites make the same (or fewer) Ipopt iterations with `ldl`, 1.3-6x faster; the fleet
-    /// of 16 satellites makes 124 relaxation iterations with it against 17 with MUMPS (both
+    /// KKT solver" and "Round 9"): every shipped scenario and fleets of 2, 4 and 8 satellites
+    /// make the same Ipopt iterations with `ldl`, 1.3-6x faster (degenerate templates can part
+    /// ways with either solver: the 4-rigid-body one 126 with `ldl`, 89 with MUMPS); the fleet
+    /// of 16 satellites makes 174 relaxation iterations with it against 17 with MUMPS (both
     /// agree to iteration 16, then the two factorizations see the inertia of a nearly singular
-    /// matrix differently).
+    /// matrix differently; MUMPS with `mumps_pivtol` 1e-2 takes 93).
     pub const LDL_MAX_PLANTS: usize = 8;
 
     /// The solver actually used for an ensemble of `plants` plants.
