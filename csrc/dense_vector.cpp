@@ -7,6 +7,13 @@
 #include "IpDenseVector.hpp"
 
 #include <atomic>
+#include <limits>
+
+extern "C" {
+// src/ipopt/dense.rs: job(ctx, 0, k) and job(ctx, k, n) for a k near n / 2, the second on
+// mux-ocp's helper thread when it is free (crate::par::join), both on this thread otherwise
+void muxocp_split_halves(Ipopt::Index n, void (*job)(void*, Ipopt::Index, Ipopt::Index), void* ctx);
+}
 
 namespace {
 
@@ -59,14 +66,53 @@ bool avx()
    return use_avx.load(std::memory_order_relaxed);
 }
 
+// From how many elements on a loop is cut in two halves, one per thread (set by mux-ocp,
+// src/ipopt/dense.rs; never until then). A thread's own setting, when positive, goes first
+// (the self-test below runs every size both ways); never below 16 elements, so that each half
+// has some (the reductions keep one result per half)
+std::atomic<Index> split_min(std::numeric_limits<Index>::max());
+thread_local Index split_min_here = 0;
+
+bool split(Index n)
+{
+   const Index m = split_min_here > 0 ? split_min_here : split_min.load(std::memory_order_relaxed);
+   return n >= 16 && n >= m;
+}
+
 template <bool A, bool B, bool C>
-void two(Index n, Number a, const Number* v1, Number b, const Number* v2, Number c, Number* y)
+void two_one(Index n, Number a, const Number* v1, Number b, const Number* v2, Number c, Number* y)
 {
    if (avx()) {
       two_avx<A, B, C>(n, a, v1, b, v2, c, y);
    } else {
       two_base<A, B, C>(n, a, v1, b, v2, c, y);
    }
+}
+
+// Each element is done alone, so the two halves give the bits of the whole loop
+template <bool A, bool B, bool C>
+struct TwoJob {
+   Number a, b, c;
+   const Number* v1;
+   const Number* v2;
+   Number* y;
+   static void run(void* p, Index lo, Index hi)
+   {
+      const TwoJob* t = static_cast<const TwoJob*>(p);
+      two_one<A, B, C>(hi - lo, t->a, A ? t->v1 + lo : t->v1, t->b, B ? t->v2 + lo : t->v2, t->c,
+                       t->y + lo);
+   }
+};
+
+template <bool A, bool B, bool C>
+void two(Index n, Number a, const Number* v1, Number b, const Number* v2, Number c, Number* y)
+{
+   if (split(n)) {
+      TwoJob<A, B, C> job = {a, b, c, v1, v2, y};
+      muxocp_split_halves(n, &TwoJob<A, B, C>::run, &job);
+      return;
+   }
+   two_one<A, B, C>(n, a, v1, b, v2, c, y);
 }
 
 // Four lanes; on a CPU without AVX the compiler does them as two pairs.
@@ -94,12 +140,11 @@ inline __attribute__((always_inline)) Number frac_seq(Index from, Index n, Numbe
 // numbers the order of the comparisons does not change a minimum; it can change which zero
 // (+0 or -0) is the minimum and what a NaN candidate leads to (a NaN is kept until the next
 // candidate replaces it), so a zero or NaN result is computed again in Ipopt's order.
-inline __attribute__((always_inline)) Number frac_body(Index n, Number tau, const Number* x,
-                                                       const Number* d)
+// The running minima of four lanes and then of the elements after them (n >= 4), combined in
+// a running minimum from 1; *nan says whether a lane met a NaN candidate
+inline __attribute__((always_inline)) Number frac_lanes(Index n, Number tau, const Number* x,
+                                                        const Number* d, bool* nan_met)
 {
-   if (n < 8) {
-      return frac_seq(0, n, 1., tau, x, d);
-   }
    const Number mt = -tau;
    const v4 vmt = {mt, mt, mt, mt};
    const v4 zero = {0., 0., 0., 0.};
@@ -119,8 +164,19 @@ inline __attribute__((always_inline)) Number frac_body(Index n, Number tau, cons
    for (int k = 0; k < 4; k++) {
       alpha = alpha < acc[k] ? alpha : acc[k];
    }
-   alpha = frac_seq(i, n, alpha, tau, x, d);
-   if (alpha == 0. || alpha != alpha || (nan[0] | nan[1] | nan[2] | nan[3])) {
+   *nan_met = (nan[0] | nan[1] | nan[2] | nan[3]) != 0;
+   return frac_seq(i, n, alpha, tau, x, d);
+}
+
+inline __attribute__((always_inline)) Number frac_body(Index n, Number tau, const Number* x,
+                                                       const Number* d)
+{
+   if (n < 8) {
+      return frac_seq(0, n, 1., tau, x, d);
+   }
+   bool nan_met;
+   const Number alpha = frac_lanes(n, tau, x, d, &nan_met);
+   if (alpha == 0. || alpha != alpha || nan_met) {
       return frac_seq(0, n, 1., tau, x, d);
    }
    return alpha;
@@ -175,6 +231,48 @@ Number frac_base(Index n, Number tau, const Number* x, const Number* d)
 {
    return frac_body(n, tau, x, d);
 }
+__attribute__((target("avx"))) Number frac_lanes_avx(Index n, Number tau, const Number* x,
+                                                      const Number* d, bool* nan_met)
+{
+   return frac_lanes(n, tau, x, d, nan_met);
+}
+Number frac_lanes_base(Index n, Number tau, const Number* x, const Number* d, bool* nan_met)
+{
+   return frac_lanes(n, tau, x, d, nan_met);
+}
+
+// The fraction to the boundary in two halves: for numbers the minimum of the two halves'
+// minima is the whole one's; a zero or NaN anywhere is done again in Ipopt's order, as in
+// frac_body
+struct FracJob {
+   Number tau;
+   const Number* x;
+   const Number* d;
+   Number alpha[2];
+   bool nan_met[2];
+   static void run(void* p, Index lo, Index hi)
+   {
+      FracJob* t = static_cast<FracJob*>(p);
+      const int k = lo == 0 ? 0 : 1;
+      t->alpha[k] = avx() ? frac_lanes_avx(hi - lo, t->tau, t->x + lo, t->d + lo, &t->nan_met[k])
+                          : frac_lanes_base(hi - lo, t->tau, t->x + lo, t->d + lo, &t->nan_met[k]);
+   }
+};
+
+Number frac(Index n, Number tau, const Number* x, const Number* d)
+{
+   if (split(n)) {
+      FracJob job = {tau, x, d, {1., 1.}, {false, false}};
+      muxocp_split_halves(n, &FracJob::run, &job);
+      const Number a0 = job.alpha[0], a1 = job.alpha[1];
+      const Number alpha = a0 < a1 ? a0 : a1;
+      if (a0 != a0 || a1 != a1 || job.nan_met[0] || job.nan_met[1] || alpha == 0.) {
+         return frac_seq(0, n, 1., tau, x, d);
+      }
+      return alpha;
+   }
+   return avx() ? frac_avx(n, tau, x, d) : frac_base(n, tau, x, d);
+}
 __attribute__((target("avx"))) Number min_avx(Index n, const Number* x)
 {
    return min_body(n, x);
@@ -194,13 +292,35 @@ void mul_base(Index n, Number* y, const Number* x)
    mul_body<Div>(n, y, x);
 }
 template <bool Div>
-void mul(Index n, Number* y, const Number* x)
+void mul_one(Index n, Number* y, const Number* x)
 {
    if (avx()) {
       mul_avx<Div>(n, y, x);
    } else {
       mul_base<Div>(n, y, x);
    }
+}
+
+template <bool Div>
+struct MulJob {
+   Number* y;
+   const Number* x;
+   static void run(void* p, Index lo, Index hi)
+   {
+      const MulJob* t = static_cast<const MulJob*>(p);
+      mul_one<Div>(hi - lo, t->y + lo, t->x + lo);
+   }
+};
+
+template <bool Div>
+void mul(Index n, Number* y, const Number* x)
+{
+   if (split(n)) {
+      MulJob<Div> job = {y, x};
+      muxocp_split_halves(n, &MulJob<Div>::run, &job);
+      return;
+   }
+   mul_one<Div>(n, y, x);
 }
 
 }  // namespace
@@ -258,8 +378,7 @@ Number DenseVector::FracToBoundImpl(const Vector& delta, Number tau) const
    if (homogeneous_ || dd->homogeneous_) {
       return muxocp_ipopt_FracToBoundImpl(this, delta, tau);
    }
-   const Index n = Dim();
-   return avx() ? frac_avx(n, tau, values_, dd->values_) : frac_base(n, tau, values_, dd->values_);
+   return frac(Dim(), tau, values_, dd->values_);
 }
 
 Number DenseVector::MinImpl() const
@@ -302,6 +421,7 @@ void DenseVector::ElementWiseDivideImpl(const Vector& x)
 
 extern "C" {
 void muxocp_dense_vector_use_avx(int on);
+int muxocp_dense_vector_split_min(int n);
 int muxocp_dense_vector_selftest(int cpu_avx, char* msg, int len);
 }
 
@@ -309,6 +429,12 @@ int muxocp_dense_vector_selftest(int cpu_avx, char* msg, int len);
 void muxocp_dense_vector_use_avx(int on)
 {
    use_avx.store(on != 0, std::memory_order_relaxed);
+}
+
+// Loops from `n` elements on in two halves (see split_min); returns the setting before
+int muxocp_dense_vector_split_min(int n)
+{
+   return split_min.exchange(n, std::memory_order_relaxed);
 }
 
 
@@ -389,13 +515,19 @@ int compare_all(char* msg, int len, int earlier, const char* form);
 int muxocp_dense_vector_selftest(int cpu_avx, char* msg, int len)
 {
    const bool was = avx();
+   const Index split_was = split_min_here;
    int bad = 0;
    for (bool on : {false, true}) {
       if (on && !cpu_avx) continue;
       use_avx.store(on);
+      // each loop whole, then from 16 elements on in two halves on the two threads
+      split_min_here = std::numeric_limits<Index>::max();
       bad += compare_all(msg, len, bad, on ? "AVX" : "baseline");
+      split_min_here = 16;
+      bad += compare_all(msg, len, bad, on ? "AVX, in halves" : "baseline, in halves");
    }
    use_avx.store(was);
+   split_min_here = split_was;
    return bad;
 }
 

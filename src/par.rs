@@ -1,7 +1,8 @@
 //! Two-way fork-join on one helper thread, for the places where a solve's work splits into
 //! two independent halves of a fraction of a millisecond each: the `ldl` factorization and
 //! solves of a horizon cut in two, the constraint, Jacobian and Hessian callbacks, the initial
-//! guess beside the NLP's build, the two trajectory CSVs.
+//! guess beside the NLP's build, the two trajectory CSVs, and Ipopt's long vector loops
+//! (`crate::ipopt::dense`).
 //!
 //! A thread per call would cost more than such a half (spawning is tens of microseconds), so
 //! one helper thread lives for the whole process: [`join`] posts the second half to it, runs

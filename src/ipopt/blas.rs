@@ -23,9 +23,16 @@
 //! byte-identical to the reference BLAS' (paper satellites 4% faster). A unit test compares
 //! every routine with the system's `libblas.so.3`: bit for bit, `dnrm2`'s 16-lane sums to
 //! 4 ulp.
+//!
+//! Long contiguous vectors (from [`super::dense::SPLIT_MIN`] elements) are copied, scaled,
+//! added and searched for their largest |x_i| in two halves, one per thread, as Ipopt's own
+//! vector loops are (`super::dense`): the same operations per element, the larger of the two
+//! halves' maxima, so the same bits (the tests run every size both ways).
 
+use super::dense::{Shared, in_halves};
 use crate::cpu::has_avx;
 use std::os::raw::c_int;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Offset of element `i` of an `n`-vector with increment `inc` (Fortran's rule: a negative
 /// increment walks the array from its end).
@@ -79,8 +86,19 @@ fn first_max_abs(x: &[f64]) -> usize {
     }
     #[cfg(target_arch = "x86_64")]
     if x.len() >= 16 && has_avx() {
-        // SAFETY: the CPU has AVX
-        let m = unsafe { max_abs_avx(x) };
+        // the halves' largest |x_i| (a maximum over numbers: the same whichever half runs
+        // first), as f64 bits
+        let ms = [AtomicU64::new(0), AtomicU64::new(0)];
+        in_halves(x.len(), |lo, hi| {
+            // SAFETY: the CPU has AVX
+            let m = unsafe { max_abs_avx(&x[lo..hi]) };
+            ms[usize::from(lo > 0)].store(m.to_bits(), Ordering::Relaxed);
+        });
+        let (m0, m1) = (
+            f64::from_bits(ms[0].load(Ordering::Relaxed)),
+            f64::from_bits(ms[1].load(Ordering::Relaxed)),
+        );
+        let m = if m1 > m0 { m1 } else { m0 };
         // the first entry equal to the largest: m >= |x[0]| (x[0] is not NaN) is one of the
         // |x_i|, or 0 = |x[0]|
         return x.iter().position(|v| v.abs() == m).unwrap_or(0);
@@ -178,8 +196,11 @@ pub unsafe extern "C" fn dcopy_(n: *const c_int, x: *const f64, incx: *const c_i
     }
     let n = n as usize;
     if incx == 1 && incy == 1 {
-        // SAFETY: n values each, not overlapping (caller's contract)
-        unsafe { std::ptr::copy_nonoverlapping(x, y, n) };
+        let (xs, ys) = (Shared(x as *mut f64), Shared(y));
+        // SAFETY: n values each, not overlapping (caller's contract); each half its own
+        in_halves(n, |lo, hi| unsafe {
+            std::ptr::copy_nonoverlapping(xs.at(lo), ys.at(lo), hi - lo)
+        });
         return;
     }
     let (ix, iy) = (incx as isize, incy as isize);
@@ -202,15 +223,18 @@ pub unsafe extern "C" fn dscal_(n: *const c_int, a: *const f64, x: *mut f64, inc
     }
     let n = n as usize;
     if incx == 1 {
-        // SAFETY: n writable values
-        let x = unsafe { std::slice::from_raw_parts_mut(x, n) };
-        #[cfg(target_arch = "x86_64")]
-        if has_avx() {
-            // SAFETY: the CPU has AVX
-            unsafe { scal_avx(a, x) };
-            return;
-        }
-        scal(a, x);
+        let xs = Shared(x);
+        in_halves(n, |lo, hi| {
+            // SAFETY: n writable values; each half its own
+            let x = unsafe { std::slice::from_raw_parts_mut(xs.at(lo), hi - lo) };
+            #[cfg(target_arch = "x86_64")]
+            if has_avx() {
+                // SAFETY: the CPU has AVX
+                unsafe { scal_avx(a, x) };
+                return;
+            }
+            scal(a, x);
+        });
         return;
     }
     for i in 0..n {
@@ -256,15 +280,23 @@ pub unsafe extern "C" fn daxpy_(
     }
     let n = n as usize;
     if incx == 1 && incy == 1 {
-        // SAFETY: n values each, not overlapping (caller's contract)
-        let (x, y) = unsafe { (std::slice::from_raw_parts(x, n), std::slice::from_raw_parts_mut(y, n)) };
-        #[cfg(target_arch = "x86_64")]
-        if has_avx() {
-            // SAFETY: the CPU has AVX
-            unsafe { axpy_avx(a, x, y) };
-            return;
-        }
-        axpy(a, x, y);
+        let (xs, ys) = (Shared(x as *mut f64), Shared(y));
+        in_halves(n, |lo, hi| {
+            // SAFETY: n values each, not overlapping (caller's contract); each half its own
+            let (x, y) = unsafe {
+                (
+                    std::slice::from_raw_parts(xs.at(lo), hi - lo),
+                    std::slice::from_raw_parts_mut(ys.at(lo), hi - lo),
+                )
+            };
+            #[cfg(target_arch = "x86_64")]
+            if has_avx() {
+                // SAFETY: the CPU has AVX
+                unsafe { axpy_avx(a, x, y) };
+                return;
+            }
+            axpy(a, x, y);
+        });
         return;
     }
     let (ix, iy) = (incx as isize, incy as isize);
@@ -456,8 +488,12 @@ mod ipopt_wrappers {
         incy: c_int,
     ) {
         if incx == 0 && incy == 1 && n > 0 {
-            // SAFETY: y holds n writable values, x one
-            unsafe { std::slice::from_raw_parts_mut(y, n as usize).fill(x.read()) };
+            // SAFETY: x holds one value
+            let (v, ys) = (unsafe { x.read() }, Shared(y));
+            // SAFETY: y holds n writable values; each half its own
+            in_halves(n as usize, |lo, hi| unsafe {
+                std::slice::from_raw_parts_mut(ys.at(lo), hi - lo).fill(v)
+            });
             return;
         }
         // SAFETY: the caller's arguments, passed on unchanged
@@ -478,15 +514,19 @@ mod ipopt_wrappers {
         incy: c_int,
     ) {
         if incx == 0 && incy == 1 && n > 0 {
-            // SAFETY: y holds n values, x one
-            let (y, p) = unsafe { (std::slice::from_raw_parts_mut(y, n as usize), x.read() * alpha) };
-            #[cfg(target_arch = "x86_64")]
-            if has_avx() {
-                // SAFETY: the CPU has AVX
-                unsafe { add_all_avx(p, y) };
-                return;
-            }
-            y.iter_mut().for_each(|v| *v += p);
+            // SAFETY: x holds one value
+            let (p, ys) = (unsafe { x.read() } * alpha, Shared(y));
+            in_halves(n as usize, |lo, hi| {
+                // SAFETY: y holds n values; each half its own
+                let y = unsafe { std::slice::from_raw_parts_mut(ys.at(lo), hi - lo) };
+                #[cfg(target_arch = "x86_64")]
+                if has_avx() {
+                    // SAFETY: the CPU has AVX
+                    unsafe { add_all_avx(p, y) };
+                    return;
+                }
+                y.iter_mut().for_each(|v| *v += p);
+            });
             return;
         }
         // SAFETY: the caller's arguments, passed on unchanged
@@ -517,29 +557,34 @@ mod ipopt_wrappers {
             .collect();
         let y0: Vec<f64> = (0..130).map(|k| (k as f64 * 0.77).sin() * 1e3).collect();
         let same = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits());
-        for n in [0, 1, 3, 4, 5, 17, 33] {
-            for incx in [0, 1, 2, -1] {
-                for incy in [1, 2, 3] {
-                    for alpha in [0.0, 1.0, -0.3, 7.5e-9, f64::INFINITY] {
-                        let (mut p, mut q) = (y0.clone(), y0.clone());
-                        // SAFETY: x holds 80 values (1 + 32 * 2 = 65 at most; x_0 alone for
-                        // incx <= 0), y 130 (1 + 32 * 3 = 97 at most)
-                        let xp = x.as_ptr();
-                        unsafe {
-                            __wrap__ZN5Ipopt11IpBlasDaxpyEidPKdiPdi(n, alpha, xp, incx, p.as_mut_ptr(), incy);
-                            __real__ZN5Ipopt11IpBlasDaxpyEidPKdiPdi(n, alpha, xp, incx, q.as_mut_ptr(), incy);
+        // each loop whole, then in two halves from 16 elements on
+        for from in [usize::MAX, 16] {
+            super::super::dense::with_split_from(from, || {
+                for n in [0, 1, 3, 4, 5, 17, 33] {
+                    for incx in [0, 1, 2, -1] {
+                        for incy in [1, 2, 3] {
+                            for alpha in [0.0, 1.0, -0.3, 7.5e-9, f64::INFINITY] {
+                                let (mut p, mut q) = (y0.clone(), y0.clone());
+                                // SAFETY: x holds 80 values (1 + 32 * 2 = 65 at most; x_0 alone for
+                                // incx <= 0), y 130 (1 + 32 * 3 = 97 at most)
+                                let xp = x.as_ptr();
+                                unsafe {
+                                    __wrap__ZN5Ipopt11IpBlasDaxpyEidPKdiPdi(n, alpha, xp, incx, p.as_mut_ptr(), incy);
+                                    __real__ZN5Ipopt11IpBlasDaxpyEidPKdiPdi(n, alpha, xp, incx, q.as_mut_ptr(), incy);
+                                }
+                                assert!(same(&p, &q), "daxpy n {n} incx {incx} incy {incy} alpha {alpha}");
+                            }
+                            let (mut p, mut q) = (y0.clone(), y0.clone());
+                            // SAFETY: as above
+                            unsafe {
+                                __wrap__ZN5Ipopt11IpBlasDcopyEiPKdiPdi(n, x.as_ptr(), incx, p.as_mut_ptr(), incy);
+                                __real__ZN5Ipopt11IpBlasDcopyEiPKdiPdi(n, x.as_ptr(), incx, q.as_mut_ptr(), incy);
+                            }
+                            assert!(same(&p, &q), "dcopy n {n} incx {incx} incy {incy} split from {from}");
                         }
-                        assert!(same(&p, &q), "daxpy n {n} incx {incx} incy {incy} alpha {alpha}");
                     }
-                    let (mut p, mut q) = (y0.clone(), y0.clone());
-                    // SAFETY: as above
-                    unsafe {
-                        __wrap__ZN5Ipopt11IpBlasDcopyEiPKdiPdi(n, x.as_ptr(), incx, p.as_mut_ptr(), incy);
-                        __real__ZN5Ipopt11IpBlasDcopyEiPKdiPdi(n, x.as_ptr(), incx, q.as_mut_ptr(), incy);
-                    }
-                    assert!(same(&p, &q), "dcopy n {n} incx {incx} incy {incy}");
                 }
-            }
+            });
         }
     }
 
@@ -679,89 +724,94 @@ mod tests {
         let (r_idamax, r_dcopy, r_dscal, r_daxpy) = (sys.idamax, sys.dcopy, sys.dscal, sys.daxpy);
         let bits = |a: f64, b: f64| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan());
         let mut cases = 0;
-        for len in [0usize, 1, 2, 3, 5, 15, 16, 17, 33, 64, 1000] {
-            for (k, x) in vectors(len.max(1) * 3, 7 + len as u64).iter().enumerate() {
-                let y0: Vec<f64> = vectors(len.max(1) * 3, 99 + len as u64)[k % 3].clone();
-                for inc in [1, 2, 3, -1, -2, 0] {
-                    let n = len as c_int;
-                    // enough entries for n values at |inc|
-                    let need = if n > 0 {
-                        1 + (len - 1) * (inc as isize).unsigned_abs()
-                    } else {
-                        0
-                    };
-                    if need > x.len() {
-                        continue;
-                    }
-                    cases += 1;
-                    // SAFETY: x holds `need` values
-                    let (a, b) = unsafe { (idamax_(&n, x.as_ptr(), &inc), r_idamax(&n, x.as_ptr(), &inc)) };
-                    assert_eq!(a, b, "idamax n {n} inc {inc} case {k}");
-                    // SAFETY: as above
-                    let (a, b) = unsafe { (dnrm2_(&n, x.as_ptr(), &inc), (sys.dnrm2)(&n, x.as_ptr(), &inc)) };
-                    // the 16-lane sum applies to plain contiguous vectors without extreme entries
-                    let big = x[..len].iter().fold(0.0f64, |m, v| m.max(v.abs()));
-                    let plain = inc == 1
-                        && len >= 16
-                        && x[..len].iter().all(|v| v.is_finite())
-                        && big <= 2f64.powi(486)
-                        && (big >= 2f64.powi(-300) || big == 0.0);
-                    if plain && has_avx() {
-                        assert!(
-                            (a - b).abs() <= 4.0 * f64::EPSILON * b,
-                            "dnrm2 n {n} case {k}: {a:e} vs {b:e}"
-                        );
-                    } else {
-                        assert!(bits(a, b), "dnrm2 n {n} inc {inc} case {k}: {a:e} vs {b:e}");
-                    }
-                    // SAFETY: as above
-                    let (a, b) = unsafe { (dasum_(&n, x.as_ptr(), &inc), (sys.dasum)(&n, x.as_ptr(), &inc)) };
-                    assert!(bits(a, b), "dasum n {n} inc {inc} case {k}: {a:e} vs {b:e}");
-                    for alpha in [0.0, 1.0, -0.5, 3.0e-7, f64::NAN] {
-                        let (mut p, mut q) = (x.clone(), x.clone());
-                        // SAFETY: as above, writable
-                        unsafe {
-                            dscal_(&n, &alpha, p.as_mut_ptr(), &inc);
-                            r_dscal(&n, &alpha, q.as_mut_ptr(), &inc);
-                        }
-                        assert!(same(&p, &q), "dscal n {n} inc {inc} a {alpha} case {k}");
-                        for incy in [1, -1, 2] {
-                            let needy = if n > 0 {
-                                1 + (len - 1) * (incy as isize).unsigned_abs()
+        // each loop whole, then in two halves from 16 elements on
+        for from in [usize::MAX, 16] {
+            crate::ipopt::dense::with_split_from(from, || {
+                for len in [0usize, 1, 2, 3, 5, 15, 16, 17, 33, 64, 1000] {
+                    for (k, x) in vectors(len.max(1) * 3, 7 + len as u64).iter().enumerate() {
+                        let y0: Vec<f64> = vectors(len.max(1) * 3, 99 + len as u64)[k % 3].clone();
+                        for inc in [1, 2, 3, -1, -2, 0] {
+                            let n = len as c_int;
+                            // enough entries for n values at |inc|
+                            let need = if n > 0 {
+                                1 + (len - 1) * (inc as isize).unsigned_abs()
                             } else {
                                 0
                             };
-                            if needy > y0.len() {
+                            if need > x.len() {
                                 continue;
                             }
-                            let (mut p, mut q) = (y0.clone(), y0.clone());
-                            // SAFETY: x holds `need`, y `needy` values; separate arrays
-                            unsafe {
-                                daxpy_(&n, &alpha, x.as_ptr(), &inc, p.as_mut_ptr(), &incy);
-                                r_daxpy(&n, &alpha, x.as_ptr(), &inc, q.as_mut_ptr(), &incy);
-                            }
-                            assert!(same(&p, &q), "daxpy n {n} incx {inc} incy {incy} a {alpha} case {k}");
-                            let (mut p, mut q) = (y0.clone(), y0.clone());
+                            cases += 1;
+                            // SAFETY: x holds `need` values
+                            let (a, b) = unsafe { (idamax_(&n, x.as_ptr(), &inc), r_idamax(&n, x.as_ptr(), &inc)) };
+                            assert_eq!(a, b, "idamax n {n} inc {inc} case {k}");
                             // SAFETY: as above
-                            unsafe {
-                                dcopy_(&n, x.as_ptr(), &inc, p.as_mut_ptr(), &incy);
-                                r_dcopy(&n, x.as_ptr(), &inc, q.as_mut_ptr(), &incy);
+                            let (a, b) = unsafe { (dnrm2_(&n, x.as_ptr(), &inc), (sys.dnrm2)(&n, x.as_ptr(), &inc)) };
+                            // the 16-lane sum applies to plain contiguous vectors without extreme entries
+                            let big = x[..len].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                            let plain = inc == 1
+                                && len >= 16
+                                && x[..len].iter().all(|v| v.is_finite())
+                                && big <= 2f64.powi(486)
+                                && (big >= 2f64.powi(-300) || big == 0.0);
+                            if plain && has_avx() {
+                                assert!(
+                                    (a - b).abs() <= 4.0 * f64::EPSILON * b,
+                                    "dnrm2 n {n} case {k}: {a:e} vs {b:e}"
+                                );
+                            } else {
+                                assert!(bits(a, b), "dnrm2 n {n} inc {inc} case {k}: {a:e} vs {b:e}");
                             }
-                            assert!(same(&p, &q), "dcopy n {n} incx {inc} incy {incy} case {k}");
-                            // SAFETY: x holds `need`, y0 `needy` values
-                            let (a, b) = unsafe {
-                                (
-                                    ddot_(&n, x.as_ptr(), &inc, y0.as_ptr(), &incy),
-                                    (sys.ddot)(&n, x.as_ptr(), &inc, y0.as_ptr(), &incy),
-                                )
-                            };
-                            assert!(bits(a, b), "ddot n {n} incx {inc} incy {incy} case {k}: {a:e} vs {b:e}");
+                            // SAFETY: as above
+                            let (a, b) = unsafe { (dasum_(&n, x.as_ptr(), &inc), (sys.dasum)(&n, x.as_ptr(), &inc)) };
+                            assert!(bits(a, b), "dasum n {n} inc {inc} case {k}: {a:e} vs {b:e}");
+                            for alpha in [0.0, 1.0, -0.5, 3.0e-7, f64::NAN] {
+                                let (mut p, mut q) = (x.clone(), x.clone());
+                                // SAFETY: as above, writable
+                                unsafe {
+                                    dscal_(&n, &alpha, p.as_mut_ptr(), &inc);
+                                    r_dscal(&n, &alpha, q.as_mut_ptr(), &inc);
+                                }
+                                assert!(same(&p, &q), "dscal n {n} inc {inc} a {alpha} case {k}");
+                                for incy in [1, -1, 2] {
+                                    let needy = if n > 0 {
+                                        1 + (len - 1) * (incy as isize).unsigned_abs()
+                                    } else {
+                                        0
+                                    };
+                                    if needy > y0.len() {
+                                        continue;
+                                    }
+                                    let (mut p, mut q) = (y0.clone(), y0.clone());
+                                    // SAFETY: x holds `need`, y `needy` values; separate arrays
+                                    unsafe {
+                                        daxpy_(&n, &alpha, x.as_ptr(), &inc, p.as_mut_ptr(), &incy);
+                                        r_daxpy(&n, &alpha, x.as_ptr(), &inc, q.as_mut_ptr(), &incy);
+                                    }
+                                    assert!(same(&p, &q), "daxpy n {n} incx {inc} incy {incy} a {alpha} case {k}");
+                                    let (mut p, mut q) = (y0.clone(), y0.clone());
+                                    // SAFETY: as above
+                                    unsafe {
+                                        dcopy_(&n, x.as_ptr(), &inc, p.as_mut_ptr(), &incy);
+                                        r_dcopy(&n, x.as_ptr(), &inc, q.as_mut_ptr(), &incy);
+                                    }
+                                    assert!(same(&p, &q), "dcopy n {n} incx {inc} incy {incy} case {k}");
+                                    // SAFETY: x holds `need`, y0 `needy` values
+                                    let (a, b) = unsafe {
+                                        (
+                                            ddot_(&n, x.as_ptr(), &inc, y0.as_ptr(), &incy),
+                                            (sys.ddot)(&n, x.as_ptr(), &inc, y0.as_ptr(), &incy),
+                                        )
+                                    };
+                                    assert!(bits(a, b), "ddot n {n} incx {inc} incy {incy} case {k}: {a:e} vs {b:e}");
+                                }
+                            }
                         }
                     }
                 }
-            }
+            });
         }
-        assert!(cases > 500, "{cases} cases");
+        assert!(cases > 1000, "{cases} cases");
     }
 
     #[test]

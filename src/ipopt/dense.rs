@@ -16,6 +16,16 @@
 //! again in Ipopt's order. So every result is Ipopt's, bit for bit; the unit test below checks
 //! that against Ipopt's own code for every size, coefficient and homogeneity it tries.
 //!
+//! Long loops run in two halves, the second on the helper thread ([`crate::par::join`]): from
+//! [`SPLIT_MIN`] elements on (128 KiB of doubles), these five loops and the level-1 routines
+//! of `super::blas` that copy, scale, add or find the largest |x_i|. At N = 1,000 no vector
+//! of the satellite pair is that long; at N = 10,000 most are, and they no longer fit a core's
+//! 2 MiB L2: each core then streams its own half from L3, and the loops (a quarter of the
+//! caller's samples there) take about half the time. Each element gets the same operations,
+//! and the minimum (maximum) of two halves' minima (maxima) is the whole loop's, the zero and
+//! NaN cases done again in Ipopt's order as above: the same bits whether a loop is cut or not,
+//! and whichever thread runs a half (the unit tests run every size both ways).
+//!
 //! How they replace Ipopt's (build.rs): in a copy of `libipopt.a` the archive member
 //! `IpDenseVector.o` gets the five symbols weakened (each also kept under a
 //! `muxocp_ipopt_` name for the test), and the compiled file is linked ahead of it; the
@@ -26,17 +36,111 @@
 #[cfg(ipopt_dense)]
 unsafe extern "C" {
     fn muxocp_dense_vector_use_avx(on: std::os::raw::c_int);
+    fn muxocp_dense_vector_split_min(n: std::os::raw::c_int) -> std::os::raw::c_int;
+}
+
+/// From this many elements on, the vector loops run in two halves, one per thread (module
+/// text). Chosen on the satellite pair's relaxation with the five C++ loops alone (us per
+/// iteration and step, medians of alternating runs): N = 10,000 3.84 -> 3.30 from 2^14
+/// elements, 3.40 from 12,288, 3.38 from 24,576; in another run 4.04 -> 3.36 from 2^14, 3.68
+/// from 2^13, 3.60 from 2^15, 4.13 from 2^16 (most of Ipopt's vectors there are shorter);
+/// N = 1,000 3.24-3.30 from 2^12, 2^13, 12,288 or 2^14 against 3.25-3.26 unsplit.
+pub const SPLIT_MIN: usize = 1 << 14;
+
+/// [`SPLIT_MIN`], or no split before [`init`] (read by the level-1 routines, `super::blas`).
+static SPLIT_FROM: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(usize::MAX);
+
+thread_local! {
+    /// this thread's own setting instead of [`SPLIT_FROM`] when positive (tests)
+    static SPLIT_HERE: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// Run `f(0, k)` and `f(k, n)` with `k = half(n)`, the second on the helper thread when it is
+/// free, if `n` is at least [`SPLIT_MIN`] (and 16: each half has elements); else `f(0, n)`.
+pub fn in_halves(n: usize, f: impl Fn(usize, usize) + Sync) {
+    let here = SPLIT_HERE.get();
+    let from = if here > 0 {
+        here
+    } else {
+        SPLIT_FROM.load(std::sync::atomic::Ordering::Relaxed)
+    };
+    if n >= from.max(16) {
+        let k = half(n);
+        crate::par::join(|| f(0, k), || f(k, n));
+    } else {
+        f(0, n);
+    }
+}
+
+/// `f()` with this thread's loops cut in halves from `from` elements on (at least 16).
+#[cfg(test)]
+pub fn with_split_from<R>(from: usize, f: impl FnOnce() -> R) -> R {
+    let was = SPLIT_HERE.replace(from);
+    let r = f();
+    SPLIT_HERE.set(was);
+    r
+}
+
+/// A raw pointer that the two halves of a loop share (each touches its own elements).
+#[derive(Clone, Copy)]
+pub struct Shared<T>(pub *mut T);
+// SAFETY: used only by the halves of one loop, which touch disjoint elements
+unsafe impl<T> Send for Shared<T> {}
+unsafe impl<T> Sync for Shared<T> {}
+
+impl<T> Shared<T> {
+    /// The pointer to element `i` (a method, so that a closure captures the whole `Shared`).
+    ///
+    /// # Safety
+    /// `i` must lie inside the allocation, as for `pointer::add`.
+    pub unsafe fn at(self, i: usize) -> *mut T {
+        // SAFETY: the caller's contract
+        unsafe { self.0.add(i) }
+    }
+}
+
+/// `k` near `n / 2`, a multiple of 8 elements (64 bytes), where a loop is cut.
+pub fn half(n: usize) -> usize {
+    (n / 2) & !7
+}
+
+/// For csrc/dense_vector.cpp: `job(ctx, 0, k)` and `job(ctx, k, n)` with `k = half(n)`, the
+/// second on the helper thread when it is free ([`crate::par::join`]).
+///
+/// # Safety
+/// `job` must be safe to call with `ctx` from either thread, the two calls at the same time
+/// (they touch disjoint elements).
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn muxocp_split_halves(
+    n: std::os::raw::c_int,
+    job: unsafe extern "C" fn(*mut std::ffi::c_void, std::os::raw::c_int, std::os::raw::c_int),
+    ctx: *mut std::ffi::c_void,
+) {
+    struct Ctx(*mut std::ffi::c_void);
+    // SAFETY: the caller's contract: the two halves may run on two threads at once
+    unsafe impl Send for Ctx {}
+    unsafe impl Sync for Ctx {}
+    let k = half(n.max(0) as usize) as std::os::raw::c_int;
+    let c = Ctx(ctx);
+    let c = &c;
+    // SAFETY: the caller's contract
+    crate::par::join(|| unsafe { job(c.0, 0, k) }, || unsafe { job(c.0, k, n) });
 }
 
 /// Tells csrc/dense_vector.cpp whether to run its AVX forms (once; it asks nothing of the CPU
-/// itself: a `cpuid` costs about 6 us on these virtual machines).
+/// itself: a `cpuid` costs about 6 us on these virtual machines), and turns on the halves from
+/// [`SPLIT_MIN`] elements on, here and there.
 pub fn init() {
-    #[cfg(ipopt_dense)]
-    {
-        static ONCE: std::sync::Once = std::sync::Once::new();
-        // SAFETY: sets an atomic flag
-        ONCE.call_once(|| unsafe { muxocp_dense_vector_use_avx(crate::cpu::has_avx() as _) });
-    }
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        SPLIT_FROM.store(SPLIT_MIN, std::sync::atomic::Ordering::Relaxed);
+        #[cfg(ipopt_dense)]
+        // SAFETY: sets two atomics
+        unsafe {
+            muxocp_dense_vector_use_avx(crate::cpu::has_avx() as _);
+            muxocp_dense_vector_split_min(SPLIT_MIN as _);
+        }
+    });
 }
 
 #[cfg(all(test, ipopt_dense))]
