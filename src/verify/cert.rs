@@ -128,6 +128,31 @@ fn tags(ens: &Ensemble, b: &Built) -> Vec<Tag> {
 /// The least-squares problem min 1/2 |E y - rhs|^2 + eps/2 |y|^2 over the multipliers y,
 /// with bounds on y (signs of bound and inequality multipliers). E is stored by rows (one row
 /// per free primal variable); the Hessian E^T E + eps I is constant and assembled once.
+/// Rotate, xor and multiply per word (the scheme of rustc's FxHash) for the normal matrix's
+/// (row, column) keys: std's SipHash, made to resist keys chosen against it, was 4-5% of a
+/// verification at N = 10,000 (`perf record`); the map only finds an entry's index, so the
+/// hash never changes a result. At N = 10,000 certificate A 209-220 -> 189-197 ms, C 95-107
+/// -> 83-84 ms (three alternating runs).
+#[derive(Default)]
+struct PairHasher(u64);
+
+impl std::hash::Hasher for PairHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_u64(&mut self, n: u64) {
+        self.0 = (self.0.rotate_left(5) ^ n).wrapping_mul(0x517c_c1b7_2722_0a95);
+    }
+    fn write_usize(&mut self, n: usize) {
+        self.write_u64(n as u64);
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
 struct Lsq {
     ny: usize,
     rhs: Vec<f64>,
@@ -150,7 +175,8 @@ impl Lsq {
             ptr.push(ent.len());
         }
         // E^T E + eps I, lower triangle
-        let mut map: std::collections::HashMap<(usize, usize), usize> = std::collections::HashMap::new();
+        let mut map: std::collections::HashMap<(usize, usize), usize, std::hash::BuildHasherDefault<PairHasher>> =
+            Default::default();
         let (mut hrow, mut hcol, mut hval) = (vec![], vec![], vec![]);
         for j in 0..ny {
             map.insert((j, j), hrow.len());
@@ -371,6 +397,18 @@ pub fn certificate(ens: &Ensemble, traj: &Trajectory, which: Which, tol: f64) ->
         ("hessian_constant".into(), OptValue::Str("yes".into())),
         ("max_iter".into(), OptValue::Int(500)),
         ("mu_strategy".into(), OptValue::Str("adaptive".into())),
+        // certificate A's fit: where no normal multipliers fit (the usual case at a multiplexed
+        // solution, its residual staying O(1)) Ipopt's error sits below `acceptable_tol` from
+        // the first iteration and 1e-14 is never reached; 15 acceptable iterations in a row
+        // (Ipopt's default) changed nothing the report shows: 36-run sweep (shipped scenarios,
+        // templates with 2-8 plants, fleets, N = 10,000), every residual of A the same to 5
+        // significant digits and chi to 6 (one run: chi's 6th), certificate C (the verdict) left at
+        // the default (not one bit of it moved); verification 6.35 -> 4.63 s summed over the
+        // sweep, paper satellites 53 -> 30 ms, the pair at N = 10,000 0.58 -> 0.33 s
+        (
+            "acceptable_iter".into(),
+            OptValue::Int(if which == Which::A { 3 } else { 15 }),
+        ),
         // the scenario's linear solver: a PASS never depends on it (the residuals are
         // recomputed from the multipliers found, however they were found). Measured: the same
         // certificate C residuals with both (paper satellites 2.9e-10 / 3.5e-10, vehicles and
