@@ -62,12 +62,6 @@ struct Helper {
 unsafe impl Sync for Helper {}
 unsafe impl Send for Helper {}
 
-/// Whether this process works on two threads (two or more cores, `MUXOCP_THREADS` not `1`);
-/// starts the helper.
-pub fn two_threads() -> bool {
-    helper().is_some()
-}
-
 fn helper() -> Option<&'static Helper> {
     static HELPER: OnceLock<Option<&'static Helper>> = OnceLock::new();
     *HELPER.get_or_init(|| {

@@ -80,25 +80,9 @@ pub fn verify(ens: &Ensemble, traj: &Trajectory, opts: VerifyOptions, extra_drif
     let mut p = primal::check(ens, traj, opts.tol);
     p.group_drift = p.group_drift.max(extra_drift);
     p.feasible &= p.group_drift <= opts.tol.max(1e-9);
-    // certificates A and C are two independent fits, run on two threads where they use `ldl`
-    // (each thread keeps its own factors, src/ipopt/ma27.rs; MUMPS in Ipopt 3.11 is not safe
-    // to run twice at once). The same bits either way (the JSON compared field for field on
-    // the paper scenarios and the pair at N = 10,000); `verify`, 8 alternating runs: pair at
-    // N = 10,000 349 -> 294 ms, paper satellites 39.9 -> 38.7, vehicles 107.6 -> 103.2 ms
-    let together = ens.solver.uses_ldl(ens.plants.len()) && crate::par::two_threads();
-    let ((a, _), (c, adj)) = if together {
-        std::thread::scope(|sc| {
-            let h = sc.spawn(|| cert::certificate(ens, traj, cert::Which::C, opts.cert_tol));
-            let a = cert::certificate(ens, traj, cert::Which::A, opts.cert_tol);
-            (a, h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-        })
-    } else {
-        (
-            cert::certificate(ens, traj, cert::Which::A, opts.cert_tol),
-            cert::certificate(ens, traj, cert::Which::C, opts.cert_tol),
-        )
-    };
+    let (a, _) = cert::certificate(ens, traj, cert::Which::A, opts.cert_tol);
     let b = cert::certificate_b(ens, traj);
+    let (c, adj) = cert::certificate(ens, traj, cert::Which::C, opts.cert_tol);
     let gains = adj
         .as_ref()
         .map(|a| switching::gains(ens, traj, &a.lambda))
