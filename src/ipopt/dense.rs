@@ -21,7 +21,7 @@
 //! of `super::blas` that copy, scale, add or find the largest |x_i|. At N = 1,000 no vector
 //! of the satellite pair is that long; at N = 10,000 most are, and they no longer fit a core's
 //! 2 MiB L2: each core then streams its own half from L3, and the loops (a quarter of the
-//! caller's samples there) take about half the time. Each element gets the same operations,
+//! samples there) take about half the time. Each element gets the same operations,
 //! and the minimum (maximum) of two halves' minima (maxima) is the whole loop's, the zero and
 //! NaN cases done again in Ipopt's order as above: the same bits whether a loop is cut or not,
 //! and whichever thread runs a half (the unit tests run every size both ways).

@@ -125,9 +125,6 @@ fn tags(ens: &Ensemble, b: &Built) -> Vec<Tag> {
     v
 }
 
-/// The least-squares problem min 1/2 |E y - rhs|^2 + eps/2 |y|^2 over the multipliers y,
-/// with bounds on y (signs of bound and inequality multipliers). E is stored by rows (one row
-/// per free primal variable); the Hessian E^T E + eps I is constant and assembled once.
 /// Rotate, xor and multiply per word (the scheme of rustc's FxHash) for the normal matrix's
 /// (row, column) keys: std's SipHash, made to resist keys chosen against it, was 4-5% of a
 /// verification at N = 10,000 (`perf record`); the map only finds an entry's index, so the
@@ -153,6 +150,9 @@ impl std::hash::Hasher for PairHasher {
     }
 }
 
+/// The least-squares problem min 1/2 |E y - rhs|^2 + eps/2 |y|^2 over the multipliers y,
+/// with bounds on y (signs of bound and inequality multipliers). E is stored by rows (one row
+/// per free primal variable); the Hessian E^T E + eps I is constant and assembled once.
 struct Lsq {
     ny: usize,
     rhs: Vec<f64>,
