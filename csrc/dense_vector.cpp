@@ -141,7 +141,7 @@ inline __attribute__((always_inline)) Number frac_seq(Index from, Index n, Numbe
 // (+0 or -0) is the minimum and what a NaN candidate leads to (a NaN is kept until the next
 // candidate replaces it), so a zero or NaN result is computed again in Ipopt's order.
 // The running minima of four lanes and then of the elements after them (n >= 4), combined in
-// a running minimum from 1; *nan says whether a lane met a NaN candidate
+// a running minimum from 1; *nan_met says whether a lane met a NaN candidate
 inline __attribute__((always_inline)) Number frac_lanes(Index n, Number tau, const Number* x,
                                                         const Number* d, bool* nan_met)
 {
