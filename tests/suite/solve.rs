@@ -360,6 +360,40 @@ fn ldl_relaxation_steps_need_no_refinement_on_a_long_horizon() {
     assert_eq!(c["solves"].as_u64().unwrap(), 2 * it + 1, "{it} iterations: {c}");
 }
 
+/// One thread or two give the same bytes. At N = 2,000 the relaxation's vectors reach the
+/// 16,384 elements from which Ipopt's vector loops run in two halves (src/ipopt/dense.rs), on
+/// top of the halves `ldl` and the callbacks always cut; `MUXOCP_THREADS=1` runs every half
+/// on the one thread.
+#[test]
+fn one_thread_or_two_give_the_same_bytes_on_a_long_horizon() {
+    let t = Tmp::new("threads");
+    let text = std::fs::read_to_string(scenario("two_satellites.toml"))
+        .unwrap()
+        .replace("step = 0.1", "step = 0.0585")
+        .replace("duration = 117.0", "steps = 2000");
+    let p = t.path("pair_2000.toml");
+    std::fs::write(&p, text).unwrap();
+    let run_with = |dir: &str, threads: Option<&str>| {
+        let mut c = std::process::Command::new(bin());
+        c.args(["solve", p.to_str().unwrap(), "--out-dir", t.path(dir).to_str().unwrap()])
+            .args(["--quiet", "--no-verify", "--no-improve"]);
+        if let Some(n) = threads {
+            c.env("MUXOCP_THREADS", n);
+        } else {
+            c.env_remove("MUXOCP_THREADS");
+        }
+        let o = c.output().unwrap();
+        assert_eq!(code(&o), 0, "{dir}: {}", stderr(&o));
+    };
+    run_with("two", None);
+    run_with("one", Some("1"));
+    for f in ["pair_2000.csv", "pair_2000.relaxed.csv"] {
+        let (a, b) = (t.path(&format!("two/{f}")), t.path(&format!("one/{f}")));
+        let (a, b) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        assert!(!a.is_empty() && a == b, "{f} differs between one thread and two");
+    }
+}
+
 /// `--no-improve` and `[solver] improve = false` give the paper's three phases: relax, round,
 /// schedule; the default adds the improvement rounds.
 #[test]
