@@ -7,11 +7,12 @@
 #include "IpDenseVector.hpp"
 
 #include <atomic>
-#include <limits>
 
 extern "C" {
-// src/ipopt/dense.rs: job(ctx, 0, k) and job(ctx, k, n) for a k near n / 2, the second on
-// mux-ocp's helper thread when it is free (crate::par::join), both on this thread otherwise
+// src/ipopt/dense.rs: whether a loop of n elements is cut in two halves (mux-ocp's one
+// setting, for its level-1 routines too); job(ctx, 0, k) and job(ctx, k, n) for a k near
+// n / 2, the second on mux-ocp's helper thread when it is free, both here otherwise
+bool muxocp_split_wanted(Ipopt::Index n);
 void muxocp_split_halves(Ipopt::Index n, void (*job)(void*, Ipopt::Index, Ipopt::Index), void* ctx);
 }
 
@@ -66,17 +67,11 @@ bool avx()
    return use_avx.load(std::memory_order_relaxed);
 }
 
-// From how many elements on a loop is cut in two halves, one per thread (set by mux-ocp,
-// src/ipopt/dense.rs; never until then). A thread's own setting, when positive, goes first
-// (the self-test below runs every size both ways); never below 16 elements, so that each half
-// has some (the reductions keep one result per half)
-std::atomic<Index> split_min(std::numeric_limits<Index>::max());
-thread_local Index split_min_here = 0;
-
+// Whether to cut a loop in two halves, one per thread (never below 16 elements: each half
+// has some, and the reductions keep one result per half)
 bool split(Index n)
 {
-   const Index m = split_min_here > 0 ? split_min_here : split_min.load(std::memory_order_relaxed);
-   return n >= 16 && n >= m;
+   return muxocp_split_wanted(n);
 }
 
 template <bool A, bool B, bool C>
@@ -421,7 +416,6 @@ void DenseVector::ElementWiseDivideImpl(const Vector& x)
 
 extern "C" {
 void muxocp_dense_vector_use_avx(int on);
-int muxocp_dense_vector_split_min(int n);
 int muxocp_dense_vector_selftest(int cpu_avx, char* msg, int len);
 }
 
@@ -431,11 +425,6 @@ void muxocp_dense_vector_use_avx(int on)
    use_avx.store(on != 0, std::memory_order_relaxed);
 }
 
-// Loops from `n` elements on in two halves (see split_min); returns the setting before
-int muxocp_dense_vector_split_min(int n)
-{
-   return split_min.exchange(n, std::memory_order_relaxed);
-}
 
 
 namespace {
@@ -515,19 +504,13 @@ int compare_all(char* msg, int len, int earlier, const char* form);
 int muxocp_dense_vector_selftest(int cpu_avx, char* msg, int len)
 {
    const bool was = avx();
-   const Index split_was = split_min_here;
    int bad = 0;
    for (bool on : {false, true}) {
       if (on && !cpu_avx) continue;
       use_avx.store(on);
-      // each loop whole, then from 16 elements on in two halves on the two threads
-      split_min_here = std::numeric_limits<Index>::max();
       bad += compare_all(msg, len, bad, on ? "AVX" : "baseline");
-      split_min_here = 16;
-      bad += compare_all(msg, len, bad, on ? "AVX, in halves" : "baseline, in halves");
    }
    use_avx.store(was);
-   split_min_here = split_was;
    return bad;
 }
 

@@ -36,7 +36,6 @@
 #[cfg(ipopt_dense)]
 unsafe extern "C" {
     fn muxocp_dense_vector_use_avx(on: std::os::raw::c_int);
-    fn muxocp_dense_vector_split_min(n: std::os::raw::c_int) -> std::os::raw::c_int;
 }
 
 /// From this many elements on, the vector loops run in two halves, one per thread (module
@@ -47,7 +46,7 @@ unsafe extern "C" {
 /// N = 1,000 3.24-3.30 from 2^12, 2^13, 12,288 or 2^14 against 3.25-3.26 unsplit.
 pub const SPLIT_MIN: usize = 1 << 14;
 
-/// [`SPLIT_MIN`], or no split before [`init`] (read by the level-1 routines, `super::blas`).
+/// [`SPLIT_MIN`], or no split before [`init`] (for the loops here and in `super::blas` alike).
 static SPLIT_FROM: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(usize::MAX);
 
 thread_local! {
@@ -55,21 +54,39 @@ thread_local! {
     static SPLIT_HERE: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
 }
 
-/// Run `f(0, k)` and `f(k, n)` with `k = half(n)`, the second on the helper thread when it is
-/// free, if `n` is at least [`SPLIT_MIN`] (and 16: each half has elements); else `f(0, n)`.
-pub fn in_halves(n: usize, f: impl Fn(usize, usize) + Sync) {
+/// Whether a loop of `n` elements runs in two halves: from [`SPLIT_MIN`] (this thread's
+/// setting instead, in tests), and never below 16 elements, so that each half has some (the
+/// reductions keep one result per half).
+fn split(n: usize) -> bool {
     let here = SPLIT_HERE.get();
     let from = if here > 0 {
         here
     } else {
         SPLIT_FROM.load(std::sync::atomic::Ordering::Relaxed)
     };
-    if n >= from.max(16) {
-        let k = half(n);
-        crate::par::join(|| f(0, k), || f(k, n));
+    n >= from.max(16)
+}
+
+/// `f(0, k)` and `f(k, n)` with `k` near `n / 2`, a multiple of 8 elements (64 bytes), the
+/// second on the helper thread when it is free.
+fn halves(n: usize, f: impl Fn(usize, usize) + Sync) {
+    let k = (n / 2) & !7;
+    crate::par::join(|| f(0, k), || f(k, n));
+}
+
+/// [`halves`] when the loop is long enough ([`split`]), else `f(0, n)`.
+pub fn in_halves(n: usize, f: impl Fn(usize, usize) + Sync) {
+    if split(n) {
+        halves(n, f);
     } else {
         f(0, n);
     }
+}
+
+/// For csrc/dense_vector.cpp: [`split`], so that both languages cut at the same length.
+#[unsafe(no_mangle)]
+pub extern "C" fn muxocp_split_wanted(n: std::os::raw::c_int) -> bool {
+    split(n.max(0) as usize)
 }
 
 /// `f()` with this thread's loops cut in halves from `from` elements on (at least 16).
@@ -82,8 +99,14 @@ pub fn with_split_from<R>(from: usize, f: impl FnOnce() -> R) -> R {
 }
 
 /// A raw pointer that the two halves of a loop share (each touches its own elements).
-#[derive(Clone, Copy)]
 pub struct Shared<T>(pub *mut T);
+// by hand: derived, both would need `T: Copy`
+impl<T> Clone for Shared<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Shared<T> {}
 // SAFETY: used only by the halves of one loop, which touch disjoint elements
 unsafe impl<T> Send for Shared<T> {}
 unsafe impl<T> Sync for Shared<T> {}
@@ -99,13 +122,7 @@ impl<T> Shared<T> {
     }
 }
 
-/// `k` near `n / 2`, a multiple of 8 elements (64 bytes), where a loop is cut.
-pub fn half(n: usize) -> usize {
-    (n / 2) & !7
-}
-
-/// For csrc/dense_vector.cpp: `job(ctx, 0, k)` and `job(ctx, k, n)` with `k = half(n)`, the
-/// second on the helper thread when it is free ([`crate::par::join`]).
+/// For csrc/dense_vector.cpp: [`halves`] of a loop the caller found long enough.
 ///
 /// # Safety
 /// `job` must be safe to call with `ctx` from either thread, the two calls at the same time
@@ -116,30 +133,23 @@ pub unsafe extern "C" fn muxocp_split_halves(
     job: unsafe extern "C" fn(*mut std::ffi::c_void, std::os::raw::c_int, std::os::raw::c_int),
     ctx: *mut std::ffi::c_void,
 ) {
-    struct Ctx(*mut std::ffi::c_void);
-    // SAFETY: the caller's contract: the two halves may run on two threads at once
-    unsafe impl Send for Ctx {}
-    unsafe impl Sync for Ctx {}
-    let k = half(n.max(0) as usize) as std::os::raw::c_int;
-    let c = Ctx(ctx);
-    let c = &c;
-    // SAFETY: the caller's contract
-    crate::par::join(|| unsafe { job(c.0, 0, k) }, || unsafe { job(c.0, k, n) });
+    let c = Shared(ctx);
+    // SAFETY: the caller's contract; k and n fit the caller's int
+    halves(n.max(0) as usize, |lo, hi| unsafe { job(c.at(0), lo as _, hi as _) });
 }
 
 /// Tells csrc/dense_vector.cpp whether to run its AVX forms (once; it asks nothing of the CPU
 /// itself: a `cpuid` costs about 6 us on these virtual machines), and turns on the halves from
-/// [`SPLIT_MIN`] elements on, here and there.
+/// [`SPLIT_MIN`] elements on.
 pub fn init() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         SPLIT_FROM.store(SPLIT_MIN, std::sync::atomic::Ordering::Relaxed);
         #[cfg(ipopt_dense)]
-        // SAFETY: sets two atomics
+        // SAFETY: sets an atomic flag
         unsafe {
-            muxocp_dense_vector_use_avx(crate::cpu::has_avx() as _);
-            muxocp_dense_vector_split_min(SPLIT_MIN as _);
-        }
+            muxocp_dense_vector_use_avx(crate::cpu::has_avx() as _)
+        };
     });
 }
 
@@ -153,12 +163,17 @@ mod tests {
 
     #[test]
     fn the_vectorized_methods_give_ipopts_own_results_bit_for_bit() {
-        let mut msg = [0 as c_char; 256];
-        // SAFETY: msg holds 256 writable bytes; the test builds its own Ipopt vectors
-        let avx = crate::cpu::has_avx() as c_int;
-        let bad = unsafe { muxocp_dense_vector_selftest(avx, msg.as_mut_ptr(), msg.len() as c_int) };
-        // SAFETY: snprintf wrote a NUL-terminated string when bad > 0
-        let text = unsafe { std::ffi::CStr::from_ptr(msg.as_ptr()) }.to_string_lossy();
-        assert_eq!(bad, 0, "{bad} results differ; first: {text}");
+        // each loop whole, then in two halves on the two threads from 16 elements on
+        for from in [usize::MAX, 16] {
+            let mut msg = [0 as c_char; 256];
+            let avx = crate::cpu::has_avx() as c_int;
+            // SAFETY: msg holds 256 writable bytes; the test builds its own Ipopt vectors
+            let bad = super::with_split_from(from, || unsafe {
+                muxocp_dense_vector_selftest(avx, msg.as_mut_ptr(), msg.len() as c_int)
+            });
+            // SAFETY: snprintf wrote a NUL-terminated string when bad > 0
+            let text = unsafe { std::ffi::CStr::from_ptr(msg.as_ptr()) }.to_string_lossy();
+            assert_eq!(bad, 0, "{bad} results differ (halves from {from}); first: {text}");
+        }
     }
 }
