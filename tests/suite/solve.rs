@@ -236,6 +236,14 @@ fn template(t: &Tmp, model: &str, plants: usize) -> String {
 }
 
 /// Solve `text` with the relaxation alone; its phase, which must have converged.
+/// The paper's satellite maneuver (117 s) in `steps` steps of `step` seconds.
+fn satellite_pair(step: &str, steps: usize) -> String {
+    std::fs::read_to_string(scenario("two_satellites.toml"))
+        .unwrap()
+        .replace("step = 0.1", &format!("step = {step}"))
+        .replace("duration = 117.0", &format!("steps = {steps}"))
+}
+
 fn relax_phase(t: &Tmp, name: &str, text: &str) -> serde_json::Value {
     let p = t.path(&format!("{name}.toml"));
     std::fs::write(&p, text).unwrap();
@@ -349,11 +357,7 @@ fn ldl_and_mumps_take_the_same_path_on_the_shipped_scenarios() {
 #[test]
 fn ldl_relaxation_steps_need_no_refinement_on_a_long_horizon() {
     let t = Tmp::new("refine");
-    let text = std::fs::read_to_string(scenario("two_satellites.toml"))
-        .unwrap()
-        .replace("step = 0.1", "step = 0.039")
-        .replace("duration = 117.0", "steps = 3000");
-    let ph = relax_phase(&t, "pair_3000", &text);
+    let ph = relax_phase(&t, "pair_3000", &satellite_pair("0.039", 3000));
     let it = ph["iterations"].as_u64().unwrap();
     let c = &ph["ldl"];
     assert_eq!(c["perturbed_pivots"], 0, "{c}");
@@ -367,12 +371,8 @@ fn ldl_relaxation_steps_need_no_refinement_on_a_long_horizon() {
 #[test]
 fn one_thread_or_two_give_the_same_bytes_on_a_long_horizon() {
     let t = Tmp::new("threads");
-    let text = std::fs::read_to_string(scenario("two_satellites.toml"))
-        .unwrap()
-        .replace("step = 0.1", "step = 0.0585")
-        .replace("duration = 117.0", "steps = 2000");
     let p = t.path("pair_2000.toml");
-    std::fs::write(&p, text).unwrap();
+    std::fs::write(&p, satellite_pair("0.0585", 2000)).unwrap();
     let run_with = |dir: &str, threads: Option<&str>| {
         let mut c = std::process::Command::new(bin());
         c.args(["solve", p.to_str().unwrap(), "--out-dir", t.path(dir).to_str().unwrap()])
