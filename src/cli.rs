@@ -220,6 +220,8 @@ pub fn main() -> ExitCode {
     };
     let _ = ctrlc::set_handler(|| {
         if INTERRUPTED.swap(true, Ordering::SeqCst) {
+            // a second Ctrl-C: out now, without the files not yet in place
+            output::remove_staged();
             std::process::exit(130);
         }
     });
@@ -440,6 +442,20 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             ens.h
         );
     }
+    let st = a.stem.clone().unwrap_or_else(|| stem(&scen_path));
+    // the relaxed trajectory's file, staged on the helper as soon as the relaxation ends (its
+    // formatting, writing and most of its flush then overlap the schedule phase; committed with
+    // the others at the end). Small runs only, where the end of the run is a visible part of it
+    let mut early: Option<crate::par::Pending<std::io::Result<output::Staged>>> = None;
+    let mut stage_relaxed = |r: &crate::traj::Trajectory| {
+        if ens.n * ens.plants.len() <= pipeline::PREBUILD_MAX_STEPS {
+            let (ens, r) = (ens.clone(), r.clone());
+            let dest = a.out_dir.join(format!("{st}.relaxed.csv"));
+            early = Some(crate::par::spawn(move || {
+                output::Staged::new(&dest, csvio::to_csv(&ens, &r).as_bytes())
+            }));
+        }
+    };
     let res: Result<MethodResult, pipeline::RunError> = match method.as_str() {
         "zstate" => pipeline::zstate(&ens, warm.as_ref(), &opts),
         "mpcc" => pipeline::mpcc(&ens, warm.as_ref(), &opts),
@@ -464,8 +480,10 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
                 },
             )
         }
-        _ => pipeline::pipeline(&ens, warm.as_ref(), &opts, RoundOptions { cia }),
+        _ => pipeline::pipeline(&ens, warm.as_ref(), &opts, RoundOptions { cia }, &mut stage_relaxed),
     };
+    // waited for here, whatever the result: a run that stops now must not leave its file behind
+    let early = early.map(|p| p.wait());
     let res = match res {
         Ok(r) => r,
         Err(e) => {
@@ -484,7 +502,6 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         Some(r) => r.primal.clone(),
         None => verify::primal::check(&ens, &res.traj, 1e-7),
     };
-    let st = a.stem.clone().unwrap_or_else(|| stem(&scen_path));
     let csv_path = a.out_dir.join(format!("{st}.csv"));
     let json_path = a.out_dir.join(format!("{st}.json"));
     let mut relaxed_path = None;
@@ -541,20 +558,20 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     };
     summary["trajectory"] = json!(csv_path.display().to_string());
     let mut outputs: Vec<(PathBuf, String)> = vec![];
-    // the two trajectories are formatted at once (each about a millisecond at N = 1170)
+    // the two trajectories are formatted at once (each about a millisecond at N = 1170), the
+    // relaxed one unless it is staged already
     let (relaxed_csv, traj_csv) = crate::par::join(
         || {
             res.relaxed
                 .as_ref()
-                .filter(|_| method != "relax")
+                .filter(|_| method != "relax" && early.is_none())
                 .map(|r| csvio::to_csv(&ens, r))
         },
         || csvio::to_csv(&ens, &res.traj),
     );
-    if let Some(text) = relaxed_csv {
-        let p = a.out_dir.join(format!("{st}{part}.relaxed.csv"));
-        relaxed_path = Some(p.display().to_string());
-        outputs.push((p, text));
+    let relaxed_dest = a.out_dir.join(format!("{st}{part}.relaxed.csv"));
+    if early.is_some() || relaxed_csv.is_some() {
+        relaxed_path = Some(relaxed_dest.display().to_string());
     }
     summary["relaxed_trajectory"] = json!(relaxed_path);
     outputs.push((csv_path.clone(), traj_csv));
@@ -586,8 +603,26 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             r.markdown(&ens, &traj_name, Some(&summary), &names),
         ));
     }
-    let files: Vec<(&Path, &[u8])> = outputs.iter().map(|(p, s)| (p.as_path(), s.as_bytes())).collect();
-    output::write_atomic_all(&files).map_err(|(p, e)| input(format!("{}: cannot write: {e}", p.display())))?;
+    let cannot = |(p, e): (PathBuf, std::io::Error)| input(format!("{}: cannot write: {e}", p.display()));
+    let mut staged = Vec::with_capacity(outputs.len() + 1);
+    match (early, relaxed_csv) {
+        (Some(s), _) => staged.push((
+            s.map_err(|e| (relaxed_dest.clone(), e)).map_err(cannot)?,
+            relaxed_dest.as_path(),
+        )),
+        (None, Some(text)) => staged.push((
+            output::Staged::new(&relaxed_dest, text.as_bytes()).map_err(|e| cannot((relaxed_dest.clone(), e)))?,
+            relaxed_dest.as_path(),
+        )),
+        (None, None) => {}
+    }
+    for (p, text) in &outputs {
+        staged.push((
+            output::Staged::new(p, text.as_bytes()).map_err(|e| cannot((p.clone(), e)))?,
+            p.as_path(),
+        ));
+    }
+    output::commit(staged).map_err(cannot)?;
     if !a.quiet {
         if let Some(r) = &report {
             eprint!("{}", r.text());

@@ -509,15 +509,18 @@ pub fn schedule(
 
 /// Up to this many plant-steps (N times M) the pipeline builds the fixed-schedule NLP while
 /// the relaxation runs (about 10 MB of NLP at the limit).
-const PREBUILD_MAX_STEPS: usize = 20_000;
+pub const PREBUILD_MAX_STEPS: usize = 20_000;
 
 /// Default pipeline: relax -> round -> schedule -> improve (the last unless `opts.improve` is
 /// false).
+/// `relaxed_ready` gets the relaxed trajectory as soon as the relaxation has ended (unless it
+/// was interrupted), while the later phases are still to run (`solve` starts writing its file).
 pub fn pipeline(
     ens: &Ensemble,
     start: Option<&Trajectory>,
     opts: &RunOptions,
     round: RoundOptions,
+    relaxed_ready: &mut dyn FnMut(&Trajectory),
 ) -> Result<MethodResult, RunError> {
     let mut phases = vec![];
     // the schedule's NLP does not depend on the schedule but for its control bounds: built on
@@ -554,6 +557,7 @@ pub fn pipeline(
             improved_steps: 0,
         });
     }
+    relaxed_ready(&relaxed);
     let t0 = Instant::now();
     let w = relaxed.w.clone().unwrap_or_default();
     let mask = match round.cia {

@@ -13,63 +13,104 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     write_atomic_all(&[(path, bytes)]).map_err(|(_, e)| e)
 }
 
-/// [`write_atomic`] for several files at once: every temporary file is written and its
-/// writeback started at once (`sync_file_range`), then each is flushed to the disk (`fsync`:
-/// the data of all is on its way, so the first commit carries them together and the later ones
-/// find little left), then, once all are on the disk, all are renamed into place, one after the
-/// other. Measured on this machine's ext4 (three files of 80, 50 and 4 kB, 10 rounds each, a C
-/// probe): fsync one after the other 0.5-1.0 ms, one thread each 0.45-0.7 ms, writeback
-/// started first 0.32-0.48 ms; renames over earlier files one after the other 0.30-0.46 ms, one
-/// thread each 0.46-1.0 ms (the threads cost more than the overlap gains). A failure before
-/// the renames changes nothing; a failed rename comes back with its path, the files before it
-/// in the list then hold their new contents, the others their earlier ones. No temporary file
-/// is left.
+/// [`write_atomic`] for several files at once: each is [`Staged`] (written under a temporary
+/// name, its writeback started), then all are [`commit`]ted. A failure before the renames
+/// changes nothing; a failed rename comes back with its path, the files before it in the list
+/// then hold their new contents, the others their earlier ones. No temporary file is left.
 pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::io::Error)> {
-    let tmps: Vec<PathBuf> = files
-        .iter()
-        .map(|(path, _)| {
-            let dir = path
-                .parent()
-                .filter(|p| !p.as_os_str().is_empty())
-                .unwrap_or(Path::new("."));
-            let name = path
-                .file_name()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            dir.join(format!(".{name}.tmp-{}", std::process::id()))
-        })
-        .collect();
-    let clean = |from: usize| {
-        for t in &tmps[from..] {
-            let _ = std::fs::remove_file(t);
+    let mut staged = Vec::with_capacity(files.len());
+    for (path, bytes) in files {
+        staged.push((Staged::new(path, bytes).map_err(|e| (path.to_path_buf(), e))?, *path));
+    }
+    commit(staged)
+}
+
+/// A file written under a temporary name in its destination's folder (`.NAME.tmp-PID`), its
+/// writeback started (`sync_file_range`), waiting to be [`commit`]ted. Dropped uncommitted, the
+/// temporary file is removed; while it exists its path is listed for [`remove_staged`] (a
+/// second Ctrl-C exits at once, without the drops).
+///
+/// A file can be staged as soon as its contents are known and committed with the others at
+/// the end: `solve` stages the relaxed trajectory while the schedule phase runs (its
+/// formatting, writing and most of its flush then leave the end of the run).
+pub struct Staged {
+    tmp: PathBuf,
+    file: Option<std::fs::File>,
+}
+
+static STAGED: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+impl Staged {
+    /// Write `bytes` to the temporary file for `dest` and start its writeback.
+    pub fn new(dest: &Path, bytes: &[u8]) -> std::io::Result<Staged> {
+        let dir = dest
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        let name = dest
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+        let file = std::fs::File::create(&tmp)?;
+        listed(|l| l.push(tmp.clone()));
+        // from here the drop removes it
+        let mut staged = Staged { tmp, file: Some(file) };
+        if let Some(f) = &mut staged.file {
+            f.write_all(bytes)?;
+            start_writeback(f);
         }
-    };
-    let mut handles = Vec::with_capacity(files.len());
-    for ((path, bytes), tmp) in files.iter().zip(&tmps) {
-        let res = std::fs::File::create(tmp).and_then(|mut f| f.write_all(bytes).map(|_| f));
-        match res {
-            Ok(f) => {
-                start_writeback(&f);
-                handles.push(f);
-            }
-            Err(e) => {
-                clean(0);
-                return Err((path.to_path_buf(), e));
-            }
+        Ok(staged)
+    }
+}
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        self.file = None;
+        if !self.tmp.as_os_str().is_empty() {
+            let _ = std::fs::remove_file(&self.tmp);
+            let tmp = std::mem::take(&mut self.tmp);
+            listed(|l| l.retain(|p| *p != tmp));
         }
     }
-    for (k, f) in handles.iter().enumerate() {
-        if let Err(e) = f.sync_all() {
-            clean(0);
-            return Err((files[k].0.to_path_buf(), e));
+}
+
+fn listed(f: impl FnOnce(&mut Vec<PathBuf>)) {
+    f(&mut STAGED.lock().unwrap_or_else(|e| e.into_inner()))
+}
+
+/// Remove every staged file not yet committed (for an exit that skips the drops).
+pub fn remove_staged() {
+    listed(|l| {
+        for p in l.drain(..) {
+            let _ = std::fs::remove_file(p);
+        }
+    })
+}
+
+/// Put staged files into place: each is flushed to the disk (`fsync`: the data of all is on its
+/// way, so the first commit carries them together and the later ones find little left), then,
+/// once all are on the disk, each is renamed to its destination, one after the other. Measured
+/// on this machine's ext4 (three files of 80, 50 and 4 kB, 10 rounds each, a C probe): fsync
+/// one after the other 0.5-1.0 ms, one thread each 0.45-0.7 ms, writeback started first
+/// 0.32-0.48 ms; renames over earlier files one after the other 0.30-0.46 ms, one thread each
+/// 0.46-1.0 ms (the threads cost more than the overlap gains). A failed flush renames nothing;
+/// a failed rename comes back with its destination, the files before it renamed, the others'
+/// temporary files removed.
+pub fn commit(mut files: Vec<(Staged, &Path)>) -> Result<(), (PathBuf, std::io::Error)> {
+    for (s, dest) in &files {
+        if let Some(Err(e)) = s.file.as_ref().map(|f| f.sync_all()) {
+            return Err((dest.to_path_buf(), e));
         }
     }
-    drop(handles);
-    for (k, ((path, _), tmp)) in files.iter().zip(&tmps).enumerate() {
-        if let Err(e) = std::fs::rename(tmp, path) {
-            clean(k);
-            return Err((path.to_path_buf(), e));
-        }
+    for (s, _) in &mut files {
+        s.file = None;
+    }
+    for (s, dest) in &mut files {
+        let dest: &Path = dest;
+        std::fs::rename(&s.tmp, dest).map_err(|e| (dest.to_path_buf(), e))?;
+        let tmp = std::mem::take(&mut s.tmp);
+        listed(|l| l.retain(|p| *p != tmp));
     }
     Ok(())
 }
