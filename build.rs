@@ -40,9 +40,21 @@ fn main() {
     for p in &lib.link_paths {
         println!("cargo:rustc-link-search=native={}", p.display());
     }
-    match static_link_args(&lib) {
+    let cxx = std::env::var("CXX").unwrap_or_else(|_| "c++".into());
+    // Ipopt's C interface, ours (csrc/ipopt_app.cpp): linked ahead of Ipopt, which it calls
+    let app = match application(&lib, &cxx) {
+        Ok(objects) => objects,
+        Err(e) => {
+            eprintln!("mux-ocp: {e}");
+            std::process::exit(1);
+        }
+    };
+    match static_link_args(&lib, &cxx) {
         Some((args, lazy)) => {
             println!("cargo:rustc-cfg=ipopt_static");
+            for o in &app {
+                println!("cargo:rustc-link-arg={}", o.display());
+            }
             for a in args {
                 println!("cargo:rustc-link-arg={a}");
             }
@@ -57,7 +69,11 @@ fn main() {
             // libipopt.so alone: it carries its own dependencies (MUMPS, LAPACK, BLAS), whose
             // development symlinks (liblapack.so, ...) Debian does not always install
             println!("cargo:warning=libipopt.a or libstdc++.a not found: linking libipopt.so");
-            println!("cargo:rustc-link-lib=dylib=ipopt");
+            for o in &app {
+                println!("cargo:rustc-link-arg={}", o.display());
+            }
+            println!("cargo:rustc-link-arg=-lipopt");
+            println!("cargo:rustc-link-arg=-lstdc++");
         }
     }
 }
@@ -72,7 +88,7 @@ struct Lazy {
 /// Linker arguments for a static Ipopt (and the libraries to open lazily, when the
 /// dependencies are the ones src/ipopt/lazy.rs forwards to), or None when an archive or a
 /// shared dependency is missing.
-fn static_link_args(lib: &pkg_config::Library) -> Option<(Vec<String>, Option<Lazy>)> {
+fn static_link_args(lib: &pkg_config::Library, cxx: &str) -> Option<(Vec<String>, Option<Lazy>)> {
     let dirs: Vec<PathBuf> = lib
         .link_paths
         .iter()
@@ -90,8 +106,7 @@ fn static_link_args(lib: &pkg_config::Library) -> Option<(Vec<String>, Option<La
         )
         .collect();
     let ipopt_a = dirs.iter().map(|d| d.join("libipopt.a")).find(|p| p.is_file())?;
-    let cxx = std::env::var("CXX").unwrap_or_else(|_| "c++".into());
-    let out = std::process::Command::new(&cxx)
+    let out = std::process::Command::new(cxx)
         .arg("-print-file-name=libstdc++.a")
         .output()
         .ok()?;
@@ -106,7 +121,7 @@ fn static_link_args(lib: &pkg_config::Library) -> Option<(Vec<String>, Option<La
         "-Wl,--wrap=_ZN5Ipopt11IpBlasDcopyEiPKdiPdi".to_string(),
         "-Wl,--wrap=_ZN5Ipopt11IpBlasDaxpyEidPKdiPdi".to_string(),
     ];
-    match dense_override(lib, &ipopt_a, &cxx) {
+    match dense_override(lib, &ipopt_a, cxx) {
         Ok((archive, objects)) => {
             println!("cargo:rustc-cfg=ipopt_dense");
             args.extend(objects.iter().map(|o| o.display().to_string()));
@@ -159,6 +174,29 @@ fn static_link_args(lib: &pkg_config::Library) -> Option<(Vec<String>, Option<La
         }
     }
     Some((args, lazy))
+}
+
+/// csrc/ipopt_app.cpp compiled against the installed Ipopt headers: the C interface's functions
+/// (`muxocp_` + their names), with one table of registered options for all problems.
+fn application(lib: &pkg_config::Library, cxx: &str) -> Result<Vec<PathBuf>, String> {
+    println!("cargo:rerun-if-changed=csrc/ipopt_app.cpp");
+    let mut build = cc::Build::new();
+    build
+        .cpp(true)
+        .compiler(cxx)
+        .file("csrc/ipopt_app.cpp")
+        .opt_level(2)
+        .cargo_metadata(false)
+        .warnings(true);
+    for d in &lib.include_paths {
+        build.flag("-isystem").flag(d.display().to_string());
+    }
+    for (k, v) in &lib.defines {
+        build.define(k, v.as_deref());
+    }
+    build
+        .try_compile_intermediates()
+        .map_err(|e| format!("compiling csrc/ipopt_app.cpp against Ipopt's headers: {e}"))
 }
 
 /// The soname of the shared library `name` links (`libdmumps_seq-5.5.so`, `liblapack.so.3`):

@@ -1,5 +1,8 @@
 //! Raw `extern "C"` declarations for Ipopt's C interface (`IpStdCInterface.h`, 3.11 and later).
-//! Names follow the header; the safe wrapper lives in `super`.
+//! Names follow the header; the safe wrapper lives in `super`. The problem functions are ours,
+//! csrc/ipopt_app.cpp (linked as `muxocp_` + the name): the same arguments and results, written
+//! on Ipopt's C++ classes so that all problems of a process share one table of registered
+//! options instead of registering Ipopt's ~300 options for each.
 #![allow(non_camel_case_types, non_snake_case, missing_docs)]
 
 use std::os::raw::{c_char, c_int, c_void};
@@ -115,6 +118,7 @@ pub type Ma27id = extern "C" fn(icntl: *mut c_int, cntl: *mut f64);
 unsafe extern "C" {
     /// Ipopt's loader hook: the MA27 routines `linear_solver = ma27` will call.
     pub fn LSL_setMA27(ma27ad: Ma27ad, ma27bd: Ma27bd, ma27cd: Ma27cd, ma27id: Ma27id);
+    #[link_name = "muxocp_create_problem"]
     pub fn CreateIpoptProblem(
         n: Index,
         x_L: *mut Number,
@@ -131,12 +135,19 @@ unsafe extern "C" {
         eval_jac_g: Eval_Jac_G_CB,
         eval_h: Eval_H_CB,
     ) -> IpoptProblem;
+    #[link_name = "muxocp_free_problem"]
     pub fn FreeIpoptProblem(ipopt_problem: IpoptProblem);
+    #[link_name = "muxocp_add_str_option"]
     pub fn AddIpoptStrOption(ipopt_problem: IpoptProblem, keyword: *mut c_char, val: *mut c_char) -> Bool;
+    #[link_name = "muxocp_add_num_option"]
     pub fn AddIpoptNumOption(ipopt_problem: IpoptProblem, keyword: *mut c_char, val: Number) -> Bool;
+    #[link_name = "muxocp_add_int_option"]
     pub fn AddIpoptIntOption(ipopt_problem: IpoptProblem, keyword: *mut c_char, val: Int) -> Bool;
+    #[link_name = "muxocp_open_output_file"]
     pub fn OpenIpoptOutputFile(ipopt_problem: IpoptProblem, file_name: *mut c_char, print_level: Int) -> Bool;
+    #[link_name = "muxocp_set_intermediate_callback"]
     pub fn SetIntermediateCallback(ipopt_problem: IpoptProblem, intermediate_cb: Intermediate_CB) -> Bool;
+    #[link_name = "muxocp_ipopt_solve"]
     pub fn IpoptSolve(
         ipopt_problem: IpoptProblem,
         x: *mut Number,
