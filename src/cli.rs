@@ -444,15 +444,15 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     }
     let st = a.stem.clone().unwrap_or_else(|| stem(&scen_path));
     // the relaxed trajectory's file, staged on the helper as soon as the relaxation ends (its
-    // formatting, writing and most of its flush then overlap the schedule phase; committed with
-    // the others at the end). Small runs only, where the end of the run is a visible part of it
+    // formatting, writing and flush then overlap the schedule phase; committed with the others
+    // at the end). Small runs only, where the end of the run is a visible part of it
     let mut early: Option<crate::par::Pending<std::io::Result<output::Staged>>> = None;
     let mut stage_relaxed = |r: &crate::traj::Trajectory| {
         if ens.n * ens.plants.len() <= pipeline::PREBUILD_MAX_STEPS {
             let (ens, r) = (ens.clone(), r.clone());
             let dest = a.out_dir.join(format!("{st}.relaxed.csv"));
             early = Some(crate::par::spawn(move || {
-                output::Staged::new(&dest, csvio::to_csv(&ens, &r).as_bytes())
+                output::Staged::new(&dest, csvio::to_csv(&ens, &r).as_bytes()).and_then(output::Staged::flush)
             }));
         }
     };

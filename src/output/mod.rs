@@ -64,6 +64,17 @@ impl Staged {
     }
 }
 
+impl Staged {
+    /// Flush the file to the disk now (`fsync`; [`commit`] then has nothing left to flush for
+    /// it): for a file staged on another thread, whose flush can then wait there.
+    pub fn flush(mut self) -> std::io::Result<Staged> {
+        if let Some(f) = self.file.take() {
+            f.sync_all()?;
+        }
+        Ok(self)
+    }
+}
+
 impl Drop for Staged {
     fn drop(&mut self) {
         self.file = None;
