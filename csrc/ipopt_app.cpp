@@ -36,15 +36,16 @@ typedef CBool (*EvalH)(Index, Number*, CBool, Number, Index, Number*, CBool, Ind
 typedef CBool (*Intermediate)(Index, Index, Number, Number, Number, Number, Number, Number, Number,
                               Number, Index, UserData);
 
-// the one table, registered once
+// the one table, registered once and kept to the end of the process (never freed: a static
+// smart pointer's destructor would free all of it at exit, for nothing)
 std::once_flag registered_once;
-SmartPtr<RegisteredOptions> registered;
+SmartPtr<RegisteredOptions>* registered = nullptr;
 
 void register_options() {
   std::call_once(registered_once, [] {
     // an application made only to register the options (no console: it never prints)
     SmartPtr<IpoptApplication> first = new IpoptApplication(false, false);
-    registered = first->RegOptions();
+    registered = new SmartPtr<RegisteredOptions>(first->RegOptions());
   });
 }
 
@@ -56,8 +57,8 @@ SmartPtr<IpoptApplication> new_application() {
   SmartPtr<Journalist> jnlst = new Journalist();
   SmartPtr<Journal> console = jnlst->AddFileJournal("console", "stdout", J_ITERSUMMARY);
   console->SetPrintLevel(J_DBG, J_NONE);
-  SmartPtr<OptionsList> options = new OptionsList(registered, jnlst);
-  return new IpoptApplication(registered, options, jnlst);
+  SmartPtr<OptionsList> options = new OptionsList(*registered, jnlst);
+  return new IpoptApplication(*registered, options, jnlst);
 }
 
 }  // namespace
