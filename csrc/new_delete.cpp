@@ -7,6 +7,8 @@
 // glibc's per-thread cache holds only 7 blocks per size, so most frees and the mallocs after
 // them take its slower paths (`_int_free`, `_int_malloc`). Here a class holds up to 256.
 //
+// The Rust code's small allocations take the same lists (src/heap.rs).
+//
 // A block of class c (16 c bytes, c = 1..64) is malloc'ed as 16 c bytes; its class is found
 // again from malloc_usable_size, which for such a block is at least 16 c (a block that malloc
 // made larger lands in a larger class, which it also fits). Blocks freed on another thread go
@@ -62,6 +64,10 @@ inline void release(void* p) {
 }
 
 }  // namespace
+
+// for the Rust side's global allocator (src/heap.rs): blocks of at most 1 KiB
+extern "C" void* muxocp_small_alloc(std::size_t n) { return allocate(n); }
+extern "C" void muxocp_small_free(void* p) { release(p); }
 
 void* operator new(std::size_t n) {
   void* p = allocate(n);

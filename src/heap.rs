@@ -1,4 +1,7 @@
-//! The allocator's setup for a solve: freed memory kept for the next allocations.
+//! The allocator's setup for a solve: freed memory kept for the next allocations, and small
+//! blocks kept on free lists in front of malloc.
+
+use std::alloc::{GlobalAlloc, Layout, System};
 
 /// glibc's allocator keeps memory a solve frees for the allocations that follow, instead of
 /// handing it back to the kernel and faulting it in again, zeroed: blocks up to 64 MiB come from
@@ -21,3 +24,74 @@ pub fn prepare() {
         libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
     }
 }
+
+/// The process's allocator: blocks of at most [`SMALL`] bytes (and alignment at most 16) come
+/// from the per-thread free lists of csrc/new_delete.cpp, which also serve Ipopt's C++ `new`,
+/// everything else from malloc ([`System`]). The solve's Rust code makes about 22,000 small
+/// allocations on the paper satellites at h = 0.5 (trajectories as vectors per plant and
+/// step, the NLP's element lists), which glibc's own cache of 7 blocks per size mostly misses.
+pub struct Cached;
+
+/// The largest block [`Cached`] takes from the free lists.
+pub const SMALL: usize = 1024;
+
+unsafe extern "C" {
+    fn muxocp_small_alloc(n: usize) -> *mut u8;
+    fn muxocp_small_free(p: *mut u8);
+}
+
+fn small(l: Layout) -> bool {
+    l.size() <= SMALL && l.align() <= 16
+}
+
+// SAFETY: small blocks come from malloc (16-byte aligned, at least the size asked for) through
+// the free lists and go back to them; the others are System's; a block's layout, and so its
+// side, is the same when it is freed
+unsafe impl GlobalAlloc for Cached {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        if small(l) {
+            unsafe { muxocp_small_alloc(l.size()) }
+        } else {
+            unsafe { System.alloc(l) }
+        }
+    }
+
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        if small(l) {
+            unsafe { muxocp_small_free(p) }
+        } else {
+            unsafe { System.dealloc(p, l) }
+        }
+    }
+
+    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
+        if small(l) {
+            let p = unsafe { muxocp_small_alloc(l.size()) };
+            if !p.is_null() {
+                unsafe { std::ptr::write_bytes(p, 0, l.size()) };
+            }
+            p
+        } else {
+            unsafe { System.alloc_zeroed(l) }
+        }
+    }
+
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, new_size: usize) -> *mut u8 {
+        // SAFETY: the caller guarantees a valid new size for this alignment
+        let nl = unsafe { Layout::from_size_align_unchecked(new_size, l.align()) };
+        if !small(l) && !small(nl) {
+            return unsafe { System.realloc(p, l, new_size) };
+        }
+        let q = unsafe { self.alloc(nl) };
+        if !q.is_null() {
+            unsafe {
+                std::ptr::copy_nonoverlapping(p, q, l.size().min(new_size));
+                self.dealloc(p, l);
+            }
+        }
+        q
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Cached = Cached;
