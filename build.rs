@@ -181,12 +181,14 @@ fn static_link_args(lib: &pkg_config::Library, cxx: &str) -> Option<(Vec<String>
 fn application(lib: &pkg_config::Library, cxx: &str) -> Result<Vec<PathBuf>, String> {
     println!("cargo:rerun-if-changed=csrc/ipopt_app.cpp");
     println!("cargo:rerun-if-changed=csrc/new_delete.cpp");
+    println!("cargo:rerun-if-changed=csrc/cpu.cpp");
     let mut build = cc::Build::new();
     build
         .cpp(true)
         .compiler(cxx)
         .file("csrc/ipopt_app.cpp")
         .file("csrc/new_delete.cpp")
+        .file("csrc/cpu.cpp")
         .opt_level(2)
         .cargo_metadata(false)
         .warnings(true);
