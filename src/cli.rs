@@ -559,16 +559,14 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     summary["trajectory"] = json!(csv_path.display().to_string());
     let mut outputs: Vec<(PathBuf, String)> = vec![];
     // the two trajectories are formatted at once (each about a millisecond at N = 1170), the
-    // relaxed one unless it is staged already
-    let (relaxed_csv, traj_csv) = crate::par::join(
-        || {
-            res.relaxed
-                .as_ref()
-                .filter(|_| method != "relax" && early.is_none())
-                .map(|r| csvio::to_csv(&ens, r))
-        },
-        || csvio::to_csv(&ens, &res.traj),
-    );
+    // relaxed one unless it is staged already; the final one alone in two halves (to_csv)
+    let (relaxed_csv, traj_csv) = match res.relaxed.as_ref().filter(|_| method != "relax" && early.is_none()) {
+        Some(r) => {
+            let (r, t) = crate::par::join(|| csvio::to_csv(&ens, r), || csvio::to_csv(&ens, &res.traj));
+            (Some(r), t)
+        }
+        None => (None, csvio::to_csv(&ens, &res.traj)),
+    };
     let relaxed_dest = a.out_dir.join(format!("{st}{part}.relaxed.csv"));
     if early.is_some() || relaxed_csv.is_some() {
         relaxed_path = Some(relaxed_dest.display().to_string());

@@ -20,9 +20,9 @@ pub fn plant_columns(p: &crate::scenario::Plant, with_w: bool) -> Vec<String> {
     c
 }
 
-/// Render the CSV text.
+/// Render the CSV text. From [`ROWS_SPLIT`] rows on, the rows are written in two halves, the
+/// second on the helper thread (`crate::par::join`), and joined: the same text.
 pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
-    use std::fmt::Write;
     let with_w = traj.w.is_some();
     let mut head = vec!["step".to_string(), "time".into(), "active".into()];
     for p in &ens.plants {
@@ -31,15 +31,41 @@ pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
     head.push("z1".into());
     head.push("z2".into());
     let nn = traj.n();
-    // about 20 bytes a number: one allocation for the whole text
-    let mut out = String::with_capacity((nn + 2) * head.len() * 20);
+    let z = crate::verify::primal::z_path(ens, traj);
+    // about 20 bytes a number: one allocation for each part of the text
+    let cap = |rows: usize| rows * head.len() * 20;
+    let mut out = String::with_capacity(cap(nn + 2));
     out.push_str(&head.join(","));
     out.push('\n');
-    let z = crate::verify::primal::z_path(ens, traj);
+    if nn + 1 >= ROWS_SPLIT {
+        let k = (nn + 1) / 2;
+        let (_, second) = crate::par::join(
+            || rows(ens, traj, &z, 0..k, &mut out),
+            || {
+                let mut s = String::with_capacity(cap(nn + 1 - k));
+                rows(ens, traj, &z, k..nn + 1, &mut s);
+                s
+            },
+        );
+        out.push_str(&second);
+    } else {
+        rows(ens, traj, &z, 0..nn + 1, &mut out);
+    }
+    out
+}
+
+/// From this many rows on [`to_csv`] writes its rows in two halves on two threads (the paper
+/// satellites at h = 0.5 have 235: about 0.25 ms of formatting, at the end of a run).
+pub const ROWS_SPLIT: usize = 128;
+
+/// The CSV rows of the steps `ts` (`z`: the auxiliary state at every step) appended to `out`.
+fn rows(ens: &Ensemble, traj: &Trajectory, z: &[[f64; 2]], ts: std::ops::Range<usize>, out: &mut String) {
+    use std::fmt::Write;
+    let nn = traj.n();
     let mut num = Num::default();
-    for t in 0..=nn {
+    for t in ts {
         let _ = write!(out, "{t},");
-        num.push(&mut out, t as f64 * ens.h);
+        num.push(out, t as f64 * ens.h);
         out.push(',');
         if t < nn {
             for (k, &i) in traj.active(t).iter().enumerate() {
@@ -54,28 +80,27 @@ pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
             let eo = p.model.euclid_offset();
             for v in p.model.group_to_csv(x).into_iter().chain(x[eo..].iter().copied()) {
                 out.push(',');
-                num.push(&mut out, v);
+                num.push(out, v);
             }
             for k in 0..p.model.nu() {
                 out.push(',');
                 if t < nn {
-                    num.push(&mut out, traj.u[i][t][k]);
+                    num.push(out, traj.u[i][t][k]);
                 }
             }
             if let Some(w) = &traj.w {
                 out.push(',');
                 if t < nn {
-                    num.push(&mut out, w[i][t]);
+                    num.push(out, w[i][t]);
                 }
             }
         }
         for v in z[t] {
             out.push(',');
-            num.push(&mut out, v);
+            num.push(out, v);
         }
         out.push('\n');
     }
-    out
 }
 
 /// Writes floats in their shortest exact (round-trip) form: `0` for zero, otherwise the `ryu`

@@ -171,3 +171,39 @@ fn ipopt_log_keeps_every_phase_and_replaces_an_old_file() {
     assert_eq!(code(&o), 2);
     assert!(stderr(&o).contains("--ipopt-log"), "{}", stderr(&o));
 }
+
+#[test]
+fn a_csv_written_in_two_halves_has_every_row_once_in_order_and_reads_back_exactly() {
+    use mux_ocp::output::csvio;
+    let text = std::fs::read_to_string(scenario("quick_satellites.toml"))
+        .unwrap()
+        .replace("steps = 100", "steps = 301");
+    let t = Tmp::new("halves");
+    let sp = t.path("s.toml");
+    std::fs::write(&sp, text).unwrap();
+    let ens = mux_ocp::scenario::load(&sp).unwrap();
+    assert!(ens.n + 1 >= csvio::ROWS_SPLIT, "the test needs the two halves");
+    // every column, a relaxed solution's w included (values that differ from row to row)
+    let mut guess = mux_ocp::mux::build::initial_guess(&ens, None);
+    let n = ens.n;
+    guess.w = Some(
+        (0..ens.plants.len())
+            .map(|i| (0..n).map(|t| (t * (i + 2)) as f64 / (3 * n) as f64).collect())
+            .collect(),
+    );
+    for threads in [true, false] {
+        mux_ocp::par::enable(threads);
+        let csv = csvio::to_csv(&ens, &guess);
+        mux_ocp::par::enable(true);
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines.len(), ens.n + 2, "header and one row per step 0..=N");
+        for (t, l) in lines[1..].iter().enumerate() {
+            assert_eq!(l.split(',').next(), Some(t.to_string().as_str()), "row {t}");
+        }
+        let p = t.path("g.csv");
+        std::fs::write(&p, &csv).unwrap();
+        let (back, _) = csvio::read(&p, &ens).unwrap();
+        assert_eq!(back.u, guess.u);
+        assert_eq!(back.w, guess.w);
+    }
+}
