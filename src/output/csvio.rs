@@ -38,7 +38,8 @@ pub fn to_csv(ens: &Ensemble, traj: &Trajectory) -> String {
     out.push_str(&head.join(","));
     out.push('\n');
     if nn + 1 >= ROWS_SPLIT {
-        let k = (nn + 1) / 2;
+        // half of the nn + 1 rows
+        let k = nn.div_ceil(2);
         let (_, second) = crate::par::join(
             || rows(ens, traj, &z, 0..k, &mut out),
             || {
