@@ -9,11 +9,13 @@
 //
 // The Rust code's small allocations take the same lists (src/heap.rs).
 //
-// A block of class c (16 c bytes, c = 1..64) is malloc'ed as 16 c bytes; its class is found
-// again from malloc_usable_size, which for such a block is at least 16 c (a block that malloc
-// made larger lands in a larger class, which it also fits). Blocks freed on another thread go
-// to that thread's lists. The lists are never returned to malloc: at most 64 x 256 blocks of up
-// to 1 KiB per thread.
+// The lists are kept by glibc's chunk size (the block plus its 8-byte header, rounded up to 16,
+// at least 32): a request takes the list of the chunk malloc would give it and, where that list
+// is empty, is malloc'ed as asked, so no block is larger than malloc alone would make it; a
+// deleted block's chunk is found again from malloc_usable_size (a block that malloc made larger
+// lands in a larger list, whose requests it also fits). Blocks freed on another thread go to
+// that thread's lists. The lists are never returned to malloc: at most 256 blocks per list of
+// chunks up to 1,040 bytes per thread.
 
 #include <malloc.h>
 
@@ -23,40 +25,47 @@
 
 namespace {
 
-constexpr std::size_t kClasses = 64;
+// chunks of 32, 48, ..., 1040 bytes: lists 2..65
+constexpr std::size_t kLists = 65;
+constexpr std::size_t kMaxRequest = 1032;
 constexpr unsigned kKeep = 256;
 
 struct FreeLists {
-  void* head[kClasses + 1];
-  unsigned count[kClasses + 1];
+  void* head[kLists + 1];
+  unsigned count[kLists + 1];
 };
 
 thread_local FreeLists lists;
 
+// the list of the chunk glibc makes for a request of n bytes (n <= kMaxRequest)
+inline std::size_t list_of(std::size_t n) {
+  std::size_t chunk = (n + 8 + 15) & ~std::size_t(15);
+  return (chunk < 32 ? 32 : chunk) >> 4;
+}
+
 inline void* allocate(std::size_t n) {
-  std::size_t c = (n + 15) >> 4;
-  if (c == 0) c = 1;
-  if (c <= kClasses) {
+  if (n <= kMaxRequest) {
     FreeLists& l = lists;
-    if (void* p = l.head[c]) {
-      l.head[c] = *static_cast<void**>(p);
-      --l.count[c];
+    std::size_t k = list_of(n);
+    if (void* p = l.head[k]) {
+      l.head[k] = *static_cast<void**>(p);
+      --l.count[k];
       return p;
     }
-    return std::malloc(c << 4);
   }
-  return std::malloc(n);
+  return std::malloc(n ? n : 1);
 }
 
 inline void release(void* p) {
   if (!p) return;
-  std::size_t c = malloc_usable_size(p) >> 4;
-  if (c >= 1 && c <= kClasses) {
+  // a heap chunk's usable size is its size less the 8-byte header
+  std::size_t k = (malloc_usable_size(p) + 8) >> 4;
+  if (k >= 2 && k <= kLists) {
     FreeLists& l = lists;
-    if (l.count[c] < kKeep) {
-      *static_cast<void**>(p) = l.head[c];
-      l.head[c] = p;
-      ++l.count[c];
+    if (l.count[k] < kKeep) {
+      *static_cast<void**>(p) = l.head[k];
+      l.head[k] = p;
+      ++l.count[k];
       return;
     }
   }
