@@ -95,3 +95,43 @@ unsafe impl GlobalAlloc for Cached {
 
 #[global_allocator]
 static ALLOCATOR: Cached = Cached;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    unsafe extern "C" {
+        fn malloc_usable_size(p: *mut u8) -> usize;
+    }
+
+    #[test]
+    fn every_block_from_the_free_lists_holds_its_request() {
+        // sizes around every chunk boundary, freed and asked again in another order, so that
+        // requests are served from blocks freed by others of the same list
+        for round in 0..3 {
+            let sizes: Vec<usize> = (1..=1100).map(|k| if round == 1 { 1101 - k } else { k }).collect();
+            let blocks: Vec<(*mut u8, usize)> = sizes
+                .iter()
+                .map(|&n| {
+                    let p = unsafe { muxocp_small_alloc(n) };
+                    assert!(!p.is_null());
+                    // SAFETY: a block from malloc
+                    assert!(unsafe { malloc_usable_size(p) } >= n, "{n} bytes asked");
+                    unsafe { std::ptr::write_bytes(p, 0xa5, n) };
+                    (p, n)
+                })
+                .collect();
+            for (p, n) in blocks {
+                assert!(unsafe { *p.add(n - 1) } == 0xa5);
+                unsafe { muxocp_small_free(p) };
+            }
+        }
+        // and through the global allocator
+        let v: Vec<Vec<u8>> = (1..2000).map(|n| vec![7u8; n]).collect();
+        assert!(
+            v.iter()
+                .enumerate()
+                .all(|(i, b)| b.len() == i + 1 && b.iter().all(|&x| x == 7))
+        );
+    }
+}
