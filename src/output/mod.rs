@@ -92,10 +92,19 @@ fn listed(f: impl FnOnce(&mut Vec<PathBuf>)) {
 
 /// Remove every staged file not yet committed (for an exit that skips the drops).
 pub fn remove_staged() {
+    remove_staged_under(Path::new(""))
+}
+
+/// [`remove_staged`] for the staged files under `dir` (all of them for an empty path).
+fn remove_staged_under(dir: &Path) {
     listed(|l| {
-        for p in l.drain(..) {
-            let _ = std::fs::remove_file(p);
-        }
+        l.retain(|p| {
+            let mine = p.starts_with(dir);
+            if mine {
+                let _ = std::fs::remove_file(p);
+            }
+            !mine
+        })
     })
 }
 
@@ -168,6 +177,39 @@ mod tests {
         assert_eq!(std::fs::read_to_string(&c).unwrap(), "333");
         assert_eq!(temps_left(&d), 0);
         write_atomic_all(&[]).unwrap();
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_staged_file_is_removed_unless_committed_and_listed_until_then() {
+        let d = dir("staged");
+        let (a, b) = (d.join("a.csv"), d.join("b.csv"));
+        std::fs::write(&a, "old a").unwrap();
+        // dropped: its temporary file goes, the earlier file stays
+        let s = Staged::new(&a, b"new a").unwrap();
+        assert_eq!(temps_left(&d), 1);
+        drop(s);
+        assert_eq!(temps_left(&d), 0);
+        assert_eq!(std::fs::read_to_string(&a).unwrap(), "old a");
+        // flushed early on another thread, committed with a file staged later
+        let early = std::thread::spawn({
+            let a = a.clone();
+            move || Staged::new(&a, b"new a").and_then(Staged::flush).unwrap()
+        })
+        .join()
+        .unwrap();
+        let late = Staged::new(&b, b"new b").unwrap();
+        commit(vec![(early, &a), (late, &b)]).unwrap();
+        assert_eq!(std::fs::read_to_string(&a).unwrap(), "new a");
+        assert_eq!(std::fs::read_to_string(&b).unwrap(), "new b");
+        assert_eq!(temps_left(&d), 0);
+        // what a second Ctrl-C does before it exits (no drops run after it), here for this
+        // test's folder only (other tests stage files at the same time)
+        let kept = Staged::new(&b, b"newer b").unwrap();
+        remove_staged_under(&d);
+        assert_eq!(temps_left(&d), 0);
+        std::mem::forget(kept);
+        assert_eq!(std::fs::read_to_string(&b).unwrap(), "new b");
         std::fs::remove_dir_all(&d).unwrap();
     }
 
