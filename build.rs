@@ -176,29 +176,32 @@ fn static_link_args(lib: &pkg_config::Library, cxx: &str) -> Option<(Vec<String>
     Some((args, lazy))
 }
 
-/// csrc/ipopt_app.cpp compiled against the installed Ipopt headers: the C interface's functions
-/// (`muxocp_` + their names), with one table of registered options for all problems.
-fn application(lib: &pkg_config::Library, cxx: &str) -> Result<Vec<PathBuf>, String> {
-    println!("cargo:rerun-if-changed=csrc/ipopt_app.cpp");
-    println!("cargo:rerun-if-changed=csrc/new_delete.cpp");
-    println!("cargo:rerun-if-changed=csrc/cpu.cpp");
+/// A C++ build with Ipopt's headers and defines, objects only (build.rs places them on the link
+/// line itself).
+fn cxx_build(lib: &pkg_config::Library, cxx: &str) -> cc::Build {
     let mut build = cc::Build::new();
-    build
-        .cpp(true)
-        .compiler(cxx)
-        .file("csrc/ipopt_app.cpp")
-        .file("csrc/new_delete.cpp")
-        .file("csrc/cpu.cpp")
-        .opt_level(2)
-        .cargo_metadata(false)
-        .warnings(true);
+    build.cpp(true).compiler(cxx).cargo_metadata(false).warnings(true);
     for d in &lib.include_paths {
+        // Ipopt's headers as system headers: their unused parameters are not ours to warn of
         build.flag("-isystem").flag(d.display().to_string());
     }
     for (k, v) in &lib.defines {
         build.define(k, v.as_deref());
     }
     build
+}
+
+/// csrc/ipopt_app.cpp compiled against the installed Ipopt headers: the C interface's functions
+/// (`muxocp_` + their names), with one table of registered options for all problems.
+fn application(lib: &pkg_config::Library, cxx: &str) -> Result<Vec<PathBuf>, String> {
+    println!("cargo:rerun-if-changed=csrc/ipopt_app.cpp");
+    println!("cargo:rerun-if-changed=csrc/new_delete.cpp");
+    println!("cargo:rerun-if-changed=csrc/cpu.cpp");
+    cxx_build(lib, cxx)
+        .file("csrc/ipopt_app.cpp")
+        .file("csrc/new_delete.cpp")
+        .file("csrc/cpu.cpp")
+        .opt_level(2)
         .try_compile_intermediates()
         .map_err(|e| format!("compiling csrc/ipopt_app.cpp against Ipopt's headers: {e}"))
 }
@@ -335,23 +338,10 @@ fn dense_override(
     }
     run(objcopy.arg(&member))?;
     run(Command::new("ar").arg("rs").arg(&copy).arg(&member))?;
-    let mut build = cc::Build::new();
-    build
-        .cpp(true)
-        .compiler(cxx)
+    let objects = cxx_build(lib, cxx)
         .file("csrc/dense_vector.cpp")
         .opt_level(3)
         .flag("-ffp-contract=off")
-        .cargo_metadata(false)
-        .warnings(true);
-    for d in &lib.include_paths {
-        // Ipopt's headers as system headers: their unused parameters are not ours to warn of
-        build.flag("-isystem").flag(d.display().to_string());
-    }
-    for (k, v) in &lib.defines {
-        build.define(k, v.as_deref());
-    }
-    let objects = build
         .try_compile_intermediates()
         .map_err(|e| format!("compiling csrc/dense_vector.cpp: {e}"))?;
     Ok((copy, objects))

@@ -178,6 +178,16 @@ class Tnlp : public TNLP {
   UserData user_;
 };
 
+// f's answer as the C interface's Bool; false when it throws
+template <class F>
+CBool guarded(F f) {
+  try {
+    return f() ? 1 : 0;
+  } catch (...) {
+    return 0;
+  }
+}
+
 }  // namespace
 
 extern "C" {
@@ -229,36 +239,20 @@ void muxocp_free_problem(MuxocpIpoptProblem* p) {
 // AddIpoptStrOption / AddIpoptNumOption / AddIpoptIntOption: false when Ipopt rejects the option
 // (it says why on the console journal).
 CBool muxocp_add_str_option(MuxocpIpoptProblem* p, char* keyword, char* val) {
-  try {
-    return p->app->Options()->SetStringValue(keyword, val) ? 1 : 0;
-  } catch (...) {
-    return 0;
-  }
+  return guarded([&] { return p->app->Options()->SetStringValue(keyword, val); });
 }
 
 CBool muxocp_add_num_option(MuxocpIpoptProblem* p, char* keyword, Number val) {
-  try {
-    return p->app->Options()->SetNumericValue(keyword, val) ? 1 : 0;
-  } catch (...) {
-    return 0;
-  }
+  return guarded([&] { return p->app->Options()->SetNumericValue(keyword, val); });
 }
 
 CBool muxocp_add_int_option(MuxocpIpoptProblem* p, char* keyword, Index val) {
-  try {
-    return p->app->Options()->SetIntegerValue(keyword, val) ? 1 : 0;
-  } catch (...) {
-    return 0;
-  }
+  return guarded([&] { return p->app->Options()->SetIntegerValue(keyword, val); });
 }
 
 // OpenIpoptOutputFile: Ipopt's output at this print level to the file as well.
 CBool muxocp_open_output_file(MuxocpIpoptProblem* p, char* file_name, Index print_level) {
-  try {
-    return p->app->OpenOutputFile(file_name, static_cast<EJournalLevel>(print_level)) ? 1 : 0;
-  } catch (...) {
-    return 0;
-  }
+  return guarded([&] { return p->app->OpenOutputFile(file_name, static_cast<EJournalLevel>(print_level)); });
 }
 
 // SetIntermediateCallback: called after every iteration; a false return stops the solve.
