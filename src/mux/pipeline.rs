@@ -513,6 +513,7 @@ pub const PREBUILD_MAX_STEPS: usize = 20_000;
 
 /// Default pipeline: relax -> round -> schedule -> improve (the last unless `opts.improve` is
 /// false).
+///
 /// `relaxed_ready` gets the relaxed trajectory as soon as the relaxation has ended (unless it
 /// was interrupted), while the later phases are still to run (`solve` starts writing its file).
 pub fn pipeline(
