@@ -603,16 +603,13 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     }
     let cannot = |(p, e): (PathBuf, std::io::Error)| input(format!("{}: cannot write: {e}", p.display()));
     let mut staged = Vec::with_capacity(outputs.len() + 1);
-    match (early, relaxed_csv) {
-        (Some(s), _) => staged.push((
-            s.map_err(|e| (relaxed_dest.clone(), e)).map_err(cannot)?,
+    // the relaxed file: staged during the schedule phase, or now
+    let relaxed = early.or_else(|| relaxed_csv.map(|text| output::Staged::new(&relaxed_dest, text.as_bytes())));
+    if let Some(s) = relaxed {
+        staged.push((
+            s.map_err(|e| cannot((relaxed_dest.clone(), e)))?,
             relaxed_dest.as_path(),
-        )),
-        (None, Some(text)) => staged.push((
-            output::Staged::new(&relaxed_dest, text.as_bytes()).map_err(|e| cannot((relaxed_dest.clone(), e)))?,
-            relaxed_dest.as_path(),
-        )),
-        (None, None) => {}
+        ));
     }
     for (p, text) in &outputs {
         staged.push((

@@ -31,8 +31,8 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), (PathBuf, std::i
 /// second Ctrl-C exits at once, without the drops).
 ///
 /// A file can be staged as soon as its contents are known and committed with the others at
-/// the end: `solve` stages the relaxed trajectory while the schedule phase runs (its
-/// formatting, writing and most of its flush then leave the end of the run).
+/// the end: `solve` stages (and flushes) the relaxed trajectory while the schedule phase runs,
+/// so that its formatting, writing and flush leave the end of the run.
 pub struct Staged {
     tmp: PathBuf,
     file: Option<std::fs::File>,
@@ -62,9 +62,7 @@ impl Staged {
         }
         Ok(staged)
     }
-}
 
-impl Staged {
     /// Flush the file to the disk now (`fsync`; [`commit`] then has nothing left to flush for
     /// it): for a file staged on another thread, whose flush can then wait there.
     pub fn flush(mut self) -> std::io::Result<Staged> {
@@ -73,15 +71,21 @@ impl Staged {
         }
         Ok(self)
     }
+
+    /// The temporary file is in place (renamed) or gone: off the list, and no longer the
+    /// drop's to remove.
+    fn settle(&mut self) -> PathBuf {
+        let tmp = std::mem::take(&mut self.tmp);
+        listed(|l| l.retain(|p| *p != tmp));
+        tmp
+    }
 }
 
 impl Drop for Staged {
     fn drop(&mut self) {
         self.file = None;
         if !self.tmp.as_os_str().is_empty() {
-            let _ = std::fs::remove_file(&self.tmp);
-            let tmp = std::mem::take(&mut self.tmp);
-            listed(|l| l.retain(|p| *p != tmp));
+            let _ = std::fs::remove_file(self.settle());
         }
     }
 }
@@ -129,8 +133,7 @@ pub fn commit(mut files: Vec<(Staged, &Path)>) -> Result<(), (PathBuf, std::io::
     for (s, dest) in &mut files {
         let dest: &Path = dest;
         std::fs::rename(&s.tmp, dest).map_err(|e| (dest.to_path_buf(), e))?;
-        let tmp = std::mem::take(&mut s.tmp);
-        listed(|l| l.retain(|p| *p != tmp));
+        s.settle();
     }
     Ok(())
 }
