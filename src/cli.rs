@@ -391,6 +391,7 @@ fn stem(p: &Path) -> String {
 
 fn solve(a: SolveArgs) -> Result<u8, InputError> {
     let t0 = Instant::now();
+    crate::par::start();
     let scen_path = a.scenarios[0].clone();
     let ens = scenario::load(&scen_path)?;
     let method = a

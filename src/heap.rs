@@ -1,7 +1,9 @@
-//! The allocator's setup for a solve: freed memory kept for the next allocations, and small
-//! blocks kept on free lists in front of malloc.
+//! The allocator's setup for a solve: freed memory kept for the next allocations, fresh heap
+//! pages mapped ahead by the helper thread, and small blocks kept on free lists in front of
+//! malloc.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// glibc's allocator keeps memory a solve frees for the allocations that follow, instead of
 /// handing it back to the kernel and faulting it in again, zeroed: blocks up to 64 MiB come from
@@ -11,18 +13,82 @@ use std::alloc::{GlobalAlloc, Layout, System};
 /// 0.99-1.06 s and page faults 758,560 -> 352,033 for 40 MB more peak memory; no change on the
 /// paper scenarios (docs/speed.md, "Round 1").
 ///
+/// The heap also grows [`PAD`] beyond each request, for the helper thread to map ahead of the
+/// solve ([`prefault_some`]).
+///
 /// Not done: marking the heap for transparent huge pages (`MADV_HUGEPAGE` on its first 64 MiB,
 /// what glibc's `glibc.malloc.hugetlb=1` does). It cut the page faults (4,563 -> 1,416 at
 /// h = 0.1) and the median time, but on this VM some runs then spent tens of milliseconds in
 /// the kernel zeroing fresh huge pages: 50 interleaved rounds at h = 0.1, mean 104.7 against
-/// 91.5 ms, 90th percentile 174.3 against 103.8 ms (docs/speed.md, "Round 3").
+/// 91.5 ms, 90th percentile 174.3 against 103.8 ms (docs/speed.md, "Round 3"; measured again
+/// in round 12: faster only when runs follow each other at once).
 pub fn prepare() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes allocator parameters; called before any thread starts
+    // SAFETY: mallopt only changes allocator parameters and sbrk(0) reads the heap's end;
+    // called before any thread starts
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 64 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+        libc::mallopt(libc::M_TOP_PAD, PAD as i32);
+        FRONTIER.store(page_up(libc::sbrk(0) as usize), Ordering::Relaxed);
     }
+}
+
+/// How far beyond a request glibc grows the heap (M_TOP_PAD; its default is 128 KiB): the
+/// stretch the helper thread can map before the solve gets there.
+const PAD: usize = 2 << 20;
+
+/// Pages mapped per call of [`prefault_some`] (16 pages, 30-50 us here): the helper looks for
+/// a posted job between two calls.
+const CHUNK: usize = 64 << 10;
+
+/// The heap's pages are mapped up to here (by [`prefault_some`]); 0: not at all.
+static FRONTIER: AtomicUsize = AtomicUsize::new(0);
+
+fn page_up(a: usize) -> usize {
+    (a + 4095) & !4095
+}
+
+/// Map the heap's next [`CHUNK`] of fresh pages (glibc's free top, up to the heap's end, which
+/// lies [`PAD`] beyond the last request), when there are any, before the program writes them;
+/// true if it did. The helper thread of `crate::par` calls it while it waits for a job, so that
+/// the main thread's first writes to fresh heap memory find their pages mapped instead of
+/// taking a page fault each: 3-5 us per 4 KiB page on this VM (a small run at h = 0.5 writes
+/// about 800 fresh heap pages on the main thread), about 2 us each when `MADV_POPULATE_WRITE`
+/// maps them in bulk, and that on the other core. The advice maps pages without changing what
+/// they hold; a kernel that does not know it (before Linux 5.14) is not asked again.
+pub fn prefault_some() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        let f = FRONTIER.load(Ordering::Relaxed);
+        if f == 0 {
+            return false;
+        }
+        // SAFETY: sbrk(0) only reads the heap's current end (glibc keeps it in a variable)
+        let end = unsafe { libc::sbrk(0) } as usize;
+        if end <= f {
+            if end < f {
+                // the heap was trimmed: map what grows back from its new end
+                FRONTIER.store(page_up(end), Ordering::Relaxed);
+            }
+            return false;
+        }
+        let n = (end - f).min(CHUNK) & !4095;
+        if n == 0 {
+            return false;
+        }
+        // SAFETY: advice on pages of the process's own heap: it maps them, their contents
+        // unchanged
+        let r = unsafe { libc::madvise(f as *mut libc::c_void, n, libc::MADV_POPULATE_WRITE) };
+        if r != 0 && std::io::Error::last_os_error().raw_os_error() == Some(libc::EINVAL) {
+            FRONTIER.store(0, Ordering::Relaxed);
+            return false;
+        }
+        FRONTIER.store(f + n, Ordering::Relaxed);
+        true
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    false
 }
 
 /// The process's allocator: blocks of at most [`SMALL`] bytes (and alignment at most 16) come
@@ -102,6 +168,49 @@ mod tests {
 
     unsafe extern "C" {
         fn malloc_usable_size(p: *mut u8) -> usize;
+    }
+
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    #[test]
+    fn the_heaps_fresh_pages_are_mapped_ahead_with_what_they_hold_unchanged() {
+        prepare();
+        // the heap grown by 1 MiB past its end (as glibc grows it), the first page written
+        const GROW: usize = 1 << 20;
+        // SAFETY: sbrk extends the process's heap; nothing else uses the new pages
+        let base = unsafe { libc::sbrk(GROW as libc::intptr_t) } as usize;
+        assert_ne!(base, usize::MAX, "sbrk failed");
+        let lo = page_up(base);
+        let hi = (base + GROW) & !4095;
+        unsafe { std::ptr::write_bytes(lo as *mut u8, 0x5a, 4096) };
+        let resident = || {
+            let mut v = vec![0u8; (hi - lo) / 4096];
+            // SAFETY: [lo, hi) is mapped heap; one byte per page out
+            let r = unsafe { libc::mincore(lo as *mut libc::c_void, hi - lo, v.as_mut_ptr()) };
+            assert_eq!(r, 0, "mincore");
+            v.iter().filter(|&&b| b & 1 == 1).count()
+        };
+        let before = resident();
+        let mut calls = 0;
+        // (the helper thread of other tests may map some of them meanwhile)
+        while prefault_some() {
+            calls += 1;
+            assert!(calls < 10_000, "prefault_some never caught up with the heap's end");
+        }
+        if FRONTIER.load(Ordering::Relaxed) == 0 {
+            eprintln!("MADV_POPULATE_WRITE not supported here: nothing mapped ahead");
+            return;
+        }
+        assert!(before < (hi - lo) / 4096, "the fresh pages were mapped already");
+        assert_eq!(
+            resident(),
+            (hi - lo) / 4096,
+            "a fresh page below the heap's end left unmapped"
+        );
+        // SAFETY: the page written above
+        let first = unsafe { std::slice::from_raw_parts(lo as *const u8, 4096) };
+        assert!(first.iter().all(|&b| b == 0x5a), "mapping ahead changed a written page");
+        let rest = unsafe { std::slice::from_raw_parts((lo + 4096) as *const u8, hi - lo - 4096) };
+        assert!(rest.iter().all(|&b| b == 0), "a fresh page mapped ahead is not zero");
     }
 
     #[test]

@@ -19,6 +19,10 @@
 //! several at once). Only one caller at a time uses it; another thread that calls [`join`]
 //! meanwhile runs both halves itself. Which thread runs a half never changes its result.
 //!
+//! While it waits for a job the helper also maps the heap's next fresh pages ahead of the
+//! caller (`crate::heap::prefault_some`, 64 KiB at a time, so that a posted job waits at most
+//! that long); [`start`] starts it at the beginning of a solve for that.
+//!
 //! [`spawn`] hands the helper a job to run while the caller goes on (the fixed-schedule NLP,
 //! built while Ipopt sets up the relaxation); [`Pending::wait`] takes it back if the helper has
 //! not started it. Joins while it runs do both halves on their caller.
@@ -97,12 +101,18 @@ fn helper() -> Option<&'static Helper> {
 
 fn work(h: &'static Helper) -> ! {
     loop {
-        let t0 = Instant::now();
+        let mut t0 = Instant::now();
         let mut spins = 0u32;
         while h.state.load(Ordering::Acquire) != POSTED {
             std::hint::spin_loop();
             spins += 1;
-            if spins.is_multiple_of(64) && t0.elapsed() > SPIN {
+            if !spins.is_multiple_of(64) {
+                continue;
+            }
+            if crate::heap::prefault_some() {
+                // the time mapping the heap's next pages took does not count as waiting
+                t0 = Instant::now();
+            } else if t0.elapsed() > SPIN {
                 // a post after this check unparks us (park returns at once on a pending token)
                 if h.state.load(Ordering::Acquire) != POSTED {
                     std::thread::park();
@@ -135,6 +145,12 @@ fn work(h: &'static Helper) -> ! {
             }
         }
     }
+}
+
+/// Start the helper thread now, where there is to be one, so that it maps the heap's next
+/// pages from the start of a solve.
+pub fn start() {
+    let _ = helper();
 }
 
 /// The helper, taken for one caller (its `busy` flag set), when there is one, it is enabled and
