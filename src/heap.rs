@@ -66,29 +66,41 @@ pub fn prefault_some() -> bool {
         }
         // SAFETY: sbrk(0) only reads the heap's current end (glibc keeps it in a variable)
         let end = unsafe { libc::sbrk(0) } as usize;
-        if end <= f {
-            if end < f {
-                // the heap was trimmed: map what grows back from its new end
-                FRONTIER.store(page_up(end), Ordering::Relaxed);
+        if end < f {
+            // the heap was trimmed: map what grows back from its new end
+            FRONTIER.store(page_up(end), Ordering::Relaxed);
+            return false;
+        }
+        match map_ahead(f, end) {
+            Some(g) if g > f => {
+                FRONTIER.store(g, Ordering::Relaxed);
+                true
             }
-            return false;
+            Some(_) => false,
+            None => {
+                FRONTIER.store(0, Ordering::Relaxed);
+                false
+            }
         }
-        let n = (end - f).min(CHUNK) & !4095;
-        if n == 0 {
-            return false;
-        }
-        // SAFETY: advice on pages of the process's own heap: it maps them, their contents
-        // unchanged
-        let r = unsafe { libc::madvise(f as *mut libc::c_void, n, libc::MADV_POPULATE_WRITE) };
-        if r != 0 && std::io::Error::last_os_error().raw_os_error() == Some(libc::EINVAL) {
-            FRONTIER.store(0, Ordering::Relaxed);
-            return false;
-        }
-        FRONTIER.store(f + n, Ordering::Relaxed);
-        true
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     false
+}
+
+/// Map the pages of `[from, end)` up to [`CHUNK`] of them (`from` page-aligned); where the
+/// mapping now ends, or None where the kernel does not know `MADV_POPULATE_WRITE`.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn map_ahead(from: usize, end: usize) -> Option<usize> {
+    let n = end.saturating_sub(from).min(CHUNK) & !4095;
+    if n == 0 {
+        return Some(from);
+    }
+    // SAFETY: advice on the caller's own mapped pages: they are mapped, their contents unchanged
+    let r = unsafe { libc::madvise(from as *mut libc::c_void, n, libc::MADV_POPULATE_WRITE) };
+    if r != 0 && std::io::Error::last_os_error().raw_os_error() == Some(libc::EINVAL) {
+        return None;
+    }
+    Some(from + n)
 }
 
 /// The process's allocator: blocks of at most [`SMALL`] bytes (and alignment at most 16) come
@@ -172,45 +184,62 @@ mod tests {
 
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     #[test]
-    fn the_heaps_fresh_pages_are_mapped_ahead_with_what_they_hold_unchanged() {
-        prepare();
-        // the heap grown by 1 MiB past its end (as glibc grows it), the first page written
-        const GROW: usize = 1 << 20;
-        // SAFETY: sbrk extends the process's heap; nothing else uses the new pages
-        let base = unsafe { libc::sbrk(GROW as libc::intptr_t) } as usize;
-        assert_ne!(base, usize::MAX, "sbrk failed");
-        let lo = page_up(base);
-        let hi = (base + GROW) & !4095;
+    fn fresh_pages_are_mapped_ahead_with_what_they_hold_unchanged() {
+        // 1 MiB of fresh memory (as the heap's free top is), its first page written
+        const LEN: usize = 1 << 20;
+        // SAFETY: a private anonymous mapping of our own, unmapped at the end
+        let p = unsafe {
+            libc::mmap(
+                std::ptr::null_mut(),
+                LEN,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
+                -1,
+                0,
+            )
+        };
+        assert_ne!(p, libc::MAP_FAILED, "mmap");
+        let (lo, hi) = (p as usize, p as usize + LEN);
+        // SAFETY: the mapping's first page
         unsafe { std::ptr::write_bytes(lo as *mut u8, 0x5a, 4096) };
         let resident = || {
-            let mut v = vec![0u8; (hi - lo) / 4096];
-            // SAFETY: [lo, hi) is mapped heap; one byte per page out
-            let r = unsafe { libc::mincore(lo as *mut libc::c_void, hi - lo, v.as_mut_ptr()) };
+            let mut v = vec![0u8; LEN / 4096];
+            // SAFETY: [lo, hi) is our mapping; one byte per page out
+            let r = unsafe { libc::mincore(lo as *mut libc::c_void, LEN, v.as_mut_ptr()) };
             assert_eq!(r, 0, "mincore");
             v.iter().filter(|&&b| b & 1 == 1).count()
         };
-        let before = resident();
+        assert_eq!(resident(), 1, "only the written page is mapped at first");
+        let mut at = lo;
         let mut calls = 0;
-        // (the helper thread of other tests may map some of them meanwhile)
-        while prefault_some() {
+        while at < hi {
+            match map_ahead(at, hi) {
+                Some(next) => {
+                    assert!(next > at && next - at <= CHUNK, "one call maps 1..=CHUNK bytes");
+                    at = next;
+                }
+                None => {
+                    eprintln!("MADV_POPULATE_WRITE not supported here: nothing mapped ahead");
+                    return;
+                }
+            }
             calls += 1;
-            assert!(calls < 10_000, "prefault_some never caught up with the heap's end");
         }
-        if FRONTIER.load(Ordering::Relaxed) == 0 {
-            eprintln!("MADV_POPULATE_WRITE not supported here: nothing mapped ahead");
-            return;
-        }
-        assert!(before < (hi - lo) / 4096, "the fresh pages were mapped already");
-        assert_eq!(
-            resident(),
-            (hi - lo) / 4096,
-            "a fresh page below the heap's end left unmapped"
+        assert_eq!(calls, LEN / CHUNK);
+        assert_eq!(map_ahead(hi, hi), Some(hi), "nothing left to map");
+        assert_eq!(resident(), LEN / 4096, "a page below the end left unmapped");
+        // SAFETY: the mapping, all of it readable
+        let bytes = unsafe { std::slice::from_raw_parts(lo as *const u8, LEN) };
+        assert!(
+            bytes[..4096].iter().all(|&b| b == 0x5a),
+            "mapping ahead changed a written page"
         );
-        // SAFETY: the page written above
-        let first = unsafe { std::slice::from_raw_parts(lo as *const u8, 4096) };
-        assert!(first.iter().all(|&b| b == 0x5a), "mapping ahead changed a written page");
-        let rest = unsafe { std::slice::from_raw_parts((lo + 4096) as *const u8, hi - lo - 4096) };
-        assert!(rest.iter().all(|&b| b == 0), "a fresh page mapped ahead is not zero");
+        assert!(
+            bytes[4096..].iter().all(|&b| b == 0),
+            "a fresh page mapped ahead is not zero"
+        );
+        // SAFETY: our mapping, no longer used
+        unsafe { libc::munmap(p, LEN) };
     }
 
     #[test]
