@@ -208,7 +208,7 @@ pub fn main() -> ExitCode {
             .location()
             .map(|l| format!(" at {}:{}", l.file(), l.line()))
             .unwrap_or_default();
-        eprintln!("mux-ocp: internal error (a bug; please report it with the input that caused it): {msg}{at}");
+        say!("mux-ocp: internal error (a bug; please report it with the input that caused it): {msg}{at}");
     }));
     let cli = match Cli::try_parse() {
         Ok(c) => c,
@@ -228,7 +228,7 @@ pub fn main() -> ExitCode {
     match run(cli) {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            eprintln!("mux-ocp: {e}");
+            say!("mux-ocp: {e}");
             ExitCode::from(EXIT_INPUT)
         }
     }
@@ -249,15 +249,16 @@ pub fn run(cli: Cli) -> Result<u8, InputError> {
         Cmd::Completions { shell } => {
             use clap::CommandFactory;
             let mut cmd = Cli::command();
-            clap_complete::generate(shell, &mut cmd, "mux-ocp", &mut std::io::stdout());
-            Ok(0)
+            let mut script = Vec::new();
+            clap_complete::generate(shell, &mut cmd, "mux-ocp", &mut script);
+            Ok(emit_code(&String::from_utf8_lossy(&script), 0))
         }
         Cmd::Verify(a) => verify_cmd(a),
         Cmd::Check { scenarios } => {
             for s in &scenarios {
                 let e = scenario::load(s)?;
                 ipopt_options(&e, None)?;
-                eprintln!(
+                say!(
                     "{}: ok ({} plants, N = {}, h = {}, m = {}, linear solver {})",
                     s.display(),
                     e.plants.len(),
@@ -270,21 +271,44 @@ pub fn run(cli: Cli) -> Result<u8, InputError> {
             Ok(0)
         }
         Cmd::Models => {
+            let mut s = String::new();
             for m in crate::plant::MODEL_DOCS {
-                println!("{} (group {}):", m.name, m.group);
-                println!("  parameters:      {}", m.params);
-                println!("  group keys:      {}", m.group_keys);
-                println!("  Euclidean state: {}", m.euclid);
-                println!("  controls:        {} (bounds required)", m.controls);
-                println!("  CSV columns:     <plant>.{{{}}}", m.columns);
+                s += &format!("{} (group {}):\n", m.name, m.group);
+                s += &format!("  parameters:      {}\n", m.params);
+                s += &format!("  group keys:      {}\n", m.group_keys);
+                s += &format!("  Euclidean state: {}\n", m.euclid);
+                s += &format!("  controls:        {} (bounds required)\n", m.controls);
+                s += &format!("  CSV columns:     <plant>.{{{}}}\n", m.columns);
             }
-            Ok(0)
+            Ok(emit_code(&s, 0))
         }
     }
 }
 
 fn input(msg: String) -> InputError {
     InputError(msg)
+}
+
+/// `s` on standard output ([`crate::say::out`]: a reader that has gone away takes what it
+/// took); whether it was written, a failure said on stderr.
+fn emit(s: &str) -> bool {
+    match crate::say::out(s) {
+        Ok(()) => true,
+        Err(e) => {
+            say!("mux-ocp: cannot write to standard output: {e}");
+            false
+        }
+    }
+}
+
+/// [`emit`], then the exit code: `code`, or at least 1 when the data could not be written.
+fn emit_code(s: &str, code: u8) -> u8 {
+    if emit(s) { code } else { code.max(1) }
+}
+
+/// One JSON object and a newline on standard output ([`emit`]).
+fn emit_json<T: serde::Serialize>(v: &T) -> bool {
+    emit(&(serde_json::to_string(v).unwrap_or_default() + "\n"))
 }
 
 /// Ipopt options from the scenario and the command line, after our defaults.
@@ -435,7 +459,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
         std::fs::File::create(l).map_err(|e| input(format!("--ipopt-log {}: cannot write: {e}", l.display())))?;
     }
     if !a.quiet {
-        eprintln!(
+        say!(
             "mux-ocp: solving {} ({} plants, N = {}, h = {}) with method {method}",
             scen_path.display(),
             ens.plants.len(),
@@ -491,7 +515,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             if e.0.contains("Ipopt rejected option") || e.0.contains("too large for Ipopt") {
                 return Err(input(format!("{}: {}", scen_path.display(), e.0)));
             }
-            eprintln!("mux-ocp: {}", e.0);
+            say!("mux-ocp: {}", e.0);
             return Ok(1);
         }
     };
@@ -584,7 +608,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     if a.plot {
         match output::plot::plot_all(&ens, &res.traj, None, &a.out_dir, &st) {
             Ok(f) => figures = f,
-            Err(e) => eprintln!("mux-ocp: plot failed: {e}"),
+            Err(e) => say!("mux-ocp: plot failed: {e}"),
         }
     }
     let report_path = a.out_dir.join(format!("{st}{part}.report.md"));
@@ -621,9 +645,9 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
     output::commit(staged).map_err(cannot)?;
     if !a.quiet {
         if let Some(r) = &report {
-            eprint!("{}", r.text());
+            crate::say::text(&r.text());
         } else if !primal.feasible || !primal.multiplexed {
-            eprintln!(
+            say!(
                 "mux-ocp: constraints violated: dynamics {:.1e} (step {} {} {}), final state {:.1e} ({} {}), control bounds {:.1e}, state bounds {:.1e} (step {} {} {}), multiplexing {:.1e} (step {})",
                 primal.max_dynamics_residual,
                 primal.dynamics_worst.step,
@@ -642,11 +666,11 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             );
         }
         if interrupted {
-            eprintln!(
+            say!(
                 "mux-ocp: interrupted: the current iterate is written under {st}.interrupted.* (earlier {st}.csv/json untouched)"
             );
         }
-        eprintln!(
+        say!(
             "mux-ocp: {} status {}, objective {:.9e}{}, multiplex_violation {:.1e}, max dynamics residual {:.1e}, {} switches, {:.2} s",
             ens.name,
             status.name(),
@@ -660,7 +684,7 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             primal.switches,
             wall
         );
-        eprintln!(
+        say!(
             "mux-ocp: wrote {}, {}{}",
             csv_path.display(),
             json_path.display(),
@@ -671,16 +695,14 @@ fn solve(a: SolveArgs) -> Result<u8, InputError> {
             }
         );
     }
-    if a.json {
-        println!("{}", serde_json::to_string(&summary).unwrap_or_default());
-    }
+    let written = !a.json || emit_json(&summary);
     // the process ends with this command: what the solve built (trajectories of small vectors
     // per step, the JSON tree, the scenario) is left to the OS instead of being freed piece by
     // piece, 0.3-0.5 ms at h = 0.1 (in-process trace)
     std::mem::forget((res, ens, report, summary, meta, outputs));
     Ok(if interrupted {
         130
-    } else if ok {
+    } else if ok && written {
         0
     } else {
         1
@@ -732,9 +754,9 @@ fn verify_cmd(a: VerifyArgs) -> Result<u8, InputError> {
         certificate: which,
     };
     let rep = verify::verify(&ens, &traj, opts, extras.matrix_drift);
-    eprint!("{}: {}", a.trajectory.display(), rep.text());
+    crate::say::text(&format!("{}: {}", a.trajectory.display(), rep.text()));
     if !extras.active_mismatch.is_empty() {
-        eprintln!(
+        say!(
             "note: the `active` column disagrees with the controls at {} step(s), first at step {}",
             extras.active_mismatch.len(),
             extras.active_mismatch[0]
@@ -765,7 +787,9 @@ fn verify_cmd(a: VerifyArgs) -> Result<u8, InputError> {
         v["trajectory"] = json!(a.trajectory.display().to_string());
         v["scenario"] = json!(ens.name);
         v["active_column_mismatch_steps"] = json!(extras.active_mismatch);
-        println!("{}", serde_json::to_string(&v).unwrap_or_default());
+        if !emit_json(&v) {
+            return Ok(1);
+        }
     }
     Ok(if rep.verdict == "pass" { 0 } else { 1 })
 }
@@ -810,6 +834,8 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
     let n = a.scenarios.len();
     let queue = std::sync::Mutex::new((0..n).collect::<std::collections::VecDeque<usize>>());
     let results: std::sync::Mutex<Vec<Option<(i32, Value, f64)>>> = std::sync::Mutex::new(vec![None; n]);
+    // a JSON line standard output did not take (other than a reader gone away): exit 1 at least
+    let unwritten = std::sync::atomic::AtomicBool::new(false);
     let t0 = Instant::now();
     std::thread::scope(|sc| {
         for _ in 0..a.jobs.min(n) {
@@ -861,11 +887,11 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
                     Err(e) => (2, json!({"scenario_file": a.scenarios[i].display().to_string(), "status": "error", "error": e.to_string()})),
                 };
                 let wall = ts.elapsed().as_secs_f64();
-                if a.json {
-                    println!("{}", serde_json::to_string(&v).unwrap_or_default());
+                if a.json && !emit_json(&v) {
+                    unwritten.store(true, Ordering::Relaxed);
                 }
                 if !a.quiet {
-                    eprintln!("mux-ocp: [{}] {} -> {} (exit {code}, {wall:.2} s)", stems[i], a.scenarios[i].display(), v["status"].as_str().unwrap_or("?"));
+                    say!("mux-ocp: [{}] {} -> {} (exit {code}, {wall:.2} s)", stems[i], a.scenarios[i].display(), v["status"].as_str().unwrap_or("?"));
                 }
                 if let Ok(mut r) = results.lock() {
                     r[i] = Some((code, v, wall));
@@ -876,9 +902,16 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
     });
     let results = results.into_inner().unwrap_or_default();
     let mut worst = 0;
-    eprintln!(
+    say!(
         "\n{:<28} {:<14} {:>14} {:>10} {:>10} {:>8} {:>9} {:>5}",
-        "scenario", "status", "objective", "gap", "mux_viol", "verdict", "wall[s]", "exit"
+        "scenario",
+        "status",
+        "objective",
+        "gap",
+        "mux_viol",
+        "verdict",
+        "wall[s]",
+        "exit"
     );
     for (i, r) in results.iter().enumerate() {
         let (code, v, wall) = r.clone().unwrap_or((2, json!({"status": "not run"}), 0.0));
@@ -889,7 +922,7 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
             worst.max(code)
         };
         let f = |k: &str| v[k].as_f64().map(|x| format!("{x:.4e}")).unwrap_or_else(|| "-".into());
-        eprintln!(
+        say!(
             "{:<28} {:<14} {:>14} {:>10} {:>10} {:>8} {:>9.2} {:>5}",
             stems[i],
             v["status"].as_str().unwrap_or("?"),
@@ -901,10 +934,13 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
             code
         );
         if let Some(e) = v["error"].as_str() {
-            eprintln!("    {}", e.lines().last().unwrap_or(""));
+            say!("    {}", e.lines().last().unwrap_or(""));
         }
     }
-    eprintln!(
+    if unwritten.load(Ordering::Relaxed) && worst != 130 {
+        worst = worst.max(1);
+    }
+    say!(
         "mux-ocp: {n} scenarios in {:.2} s, worst exit code {worst}",
         t0.elapsed().as_secs_f64()
     );
@@ -924,7 +960,7 @@ fn plot_cmd(a: PlotArgs) -> Result<u8, InputError> {
     let files =
         output::plot::plot_all(&ens, &traj, a.adjoints.as_deref(), &dir, &stem(&a.trajectory)).map_err(input)?;
     for f in files {
-        eprintln!("mux-ocp: wrote {}", f.display());
+        say!("mux-ocp: wrote {}", f.display());
     }
     Ok(0)
 }
@@ -932,7 +968,7 @@ fn plot_cmd(a: PlotArgs) -> Result<u8, InputError> {
 fn init_cmd(a: InitArgs) -> Result<u8, InputError> {
     let text = crate::scenario::template::template(&a.model, a.plants).map_err(input)?;
     match &a.output {
-        None => print!("{text}"),
+        None => return Ok(emit_code(&text, 0)),
         Some(p) => {
             if p.exists() {
                 return Err(input(format!(
@@ -942,7 +978,7 @@ fn init_cmd(a: InitArgs) -> Result<u8, InputError> {
             }
             output::write_atomic(p, text.as_bytes())
                 .map_err(|e| input(format!("{}: cannot write: {e}", p.display())))?;
-            eprintln!("mux-ocp: wrote {}", p.display());
+            say!("mux-ocp: wrote {}", p.display());
         }
     }
     Ok(0)

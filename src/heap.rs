@@ -219,7 +219,7 @@ mod tests {
                     at = next;
                 }
                 None => {
-                    eprintln!("MADV_POPULATE_WRITE not supported here: nothing mapped ahead");
+                    say!("MADV_POPULATE_WRITE not supported here: nothing mapped ahead");
                     return;
                 }
             }

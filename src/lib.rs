@@ -13,6 +13,10 @@
 // Index loops mirror the maths (t, i, k as in the paper); boxed callbacks have long types.
 #![allow(clippy::needless_range_loop, clippy::type_complexity)]
 
+// `say!` (one write per message, never a panic) for the modules below
+#[macro_use]
+pub mod say;
+
 pub mod cli;
 pub mod cpu;
 pub mod heap;

@@ -105,7 +105,7 @@ fn resolve(lib: &Library, name: &CStr) -> usize {
     match lib.symbol(name) {
         Ok(p) => p,
         Err(e) => {
-            eprintln!("mux-ocp: {} needs {}: {e}", name.to_string_lossy(), lib.soname);
+            say!("mux-ocp: {} needs {}: {e}", name.to_string_lossy(), lib.soname);
             // SAFETY: ends the process at once (no unwinding through Ipopt's frames)
             unsafe { libc::_exit(1) }
         }

@@ -814,7 +814,7 @@ pub fn solve(
     // solution
     drop(owner);
     if let Err(e) = log.collect() {
-        eprintln!("mux-ocp: warning: {e}");
+        say!("mux-ocp: warning: {e}");
     }
     Ok(Solution {
         code: ReturnCode::from_code(code),

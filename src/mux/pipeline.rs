@@ -176,7 +176,7 @@ fn solve_built(
     b.nlp.on_iter = Some(Box::new(move |it: &ipopt::IterInfo| {
         if !quiet && last.elapsed().as_secs_f64() >= 0.2 {
             last = Instant::now();
-            eprintln!(
+            say!(
                 "  [{pname}] iter {:>4}{} obj {:>11.4e}  inf_pr {:>8.1e}  inf_du {:>8.1e}  mu {:>7.1e}",
                 it.iter,
                 if it.alg_mod == 1 { "r" } else { " " },
@@ -276,7 +276,7 @@ fn solve_built(
         ldl: sol.ldl,
     };
     if !opts.quiet {
-        eprintln!(
+        say!(
             "  [{}] {} after {} iterations, objective {:.6e}, {:.3} s",
             phase.name,
             phase.status.name(),

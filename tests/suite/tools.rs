@@ -207,3 +207,66 @@ fn a_csv_written_in_two_halves_has_every_row_once_in_order_and_reads_back_exactl
         assert_eq!(back.w, guess.w);
     }
 }
+
+/// A reader that goes away (`mux-ocp models | head -3`, a log collector that died) is no
+/// crash: with standard output or error, or both, a closed pipe, every command ends with the
+/// exit code it has otherwise and the solve's files are all written, the same bytes; a stdout
+/// that cannot take the data for another reason (a full disk) is exit 1 with a message.
+#[test]
+fn a_closed_stdout_or_stderr_loses_neither_the_run_nor_its_exit_code() {
+    use std::process::{Command, Stdio};
+    let t = Tmp::new("pipes");
+    let quick = scenario("quick_satellites.toml");
+    let o = solve(&quick, &t.path("ref"), &["--no-improve"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let want = std::fs::read(t.path("ref/quick_satellites.csv")).unwrap();
+    // a pipe whose reading end is already closed
+    let closed = || {
+        let (r, w) = std::io::pipe().unwrap();
+        drop(r);
+        Stdio::from(w)
+    };
+    for (k, (out, err)) in [(true, false), (false, true), (true, true)].into_iter().enumerate() {
+        let dir = t.path(&format!("o{k}"));
+        let d = dir.to_str().unwrap();
+        let q = quick.to_str().unwrap();
+        let csv = dir.join("quick_satellites.csv");
+        for (args, want_code) in [
+            (vec!["solve", q, "--no-improve", "--json", "--out-dir", d], 0),
+            (vec!["verify", csv.to_str().unwrap(), "--json"], 0),
+            (vec!["check", q], 0),
+            (vec!["models"], 0),
+            (vec!["init", "satellite", "--plants", "2"], 0),
+            (vec!["completions", "bash"], 0),
+            (vec!["check", "/no/such/scenario.toml"], 2),
+        ] {
+            let mut c = Command::new(bin());
+            c.args(&args);
+            c.stdout(if out { closed() } else { Stdio::null() });
+            c.stderr(if err { closed() } else { Stdio::null() });
+            let st = c.status().unwrap();
+            assert_eq!(
+                st.code(),
+                Some(want_code),
+                "{args:?} with stdout closed {out}, stderr closed {err}: {st}"
+            );
+        }
+        assert_eq!(
+            std::fs::read(&csv).unwrap(),
+            want,
+            "the CSV written with stdout closed {out}, stderr closed {err}"
+        );
+        assert!(dir.join("quick_satellites.json").exists());
+    }
+    if std::path::Path::new("/dev/full").exists() {
+        for args in [vec!["models"], vec!["init", "linear"]] {
+            let o = Command::new(bin())
+                .args(&args)
+                .stdout(std::fs::File::create("/dev/full").unwrap())
+                .output()
+                .unwrap();
+            assert_eq!(code(&o), 1, "{args:?} into /dev/full");
+            assert!(stderr(&o).contains("cannot write to standard output"), "{}", stderr(&o));
+        }
+    }
+}
