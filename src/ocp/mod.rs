@@ -529,8 +529,12 @@ pub struct ElementNlp {
     jac_cols: Vec<usize>,
     hess_rows: Vec<usize>,
     hess_cols: Vec<usize>,
-    /// Jacobian values of the constant columns (computed at the first evaluation).
+    /// Jacobian values of the constant columns, for an NLP prepared ahead of its solve
+    /// ([`ElementNlp::prepare`]); without them an array that does not hold the constants gets
+    /// them evaluated into it.
     jac_const: Option<Vec<f64>>,
+    /// The constant columns have been evaluated and found finite (checked once).
+    jac_const_finite: bool,
     /// The physical point x_i scale_i of the callback being evaluated (see
     /// [`ElementNlp::physical`]), kept between callbacks for its allocation and for the next
     /// callback at the same point.
@@ -925,6 +929,7 @@ impl Builder {
             hess_rows: hr,
             hess_cols: hc,
             jac_const: None,
+            jac_const_finite: false,
             xs: Vec::new(),
             xs_reusable: false,
             ipopt_new_x: None,
@@ -962,6 +967,7 @@ impl ElementNlp {
         self.jac_columns::<false>(x, c);
         if c.iter().all(|a| a.is_finite()) {
             self.jac_const = Some(c.to_vec());
+            self.jac_const_finite = true;
         }
     }
 
@@ -1310,39 +1316,69 @@ impl ElementNlp {
     fn jac_values_at(&mut self, x: &[f64], v: &mut [f64], kept: bool) -> bool {
         // Columns of variables that enter linearly are constant (a dynamics row
         // x_{t+1,r} - f_r in x_{t+1}, controls through a constant input matrix, sums):
-        // evaluated once, copied afterwards into an array that does not hold them yet (into
-        // Ipopt's own, once per solve: measured at N = 1,170, leaving out the copy and a check
-        // of the whole array took this callback from 118-124 to 102 us a call, passes bound by
-        // memory traffic); only the nonlinear columns are evaluated at each call. The constants
-        // are finite (kept only then), so only the nonlinear values are checked.
+        // written once into an array that does not hold them yet (into Ipopt's own, once per
+        // solve: measured at N = 1,170, leaving out the copy and a check of the whole array
+        // took this callback from 118-124 to 102 us a call, passes bound by memory traffic);
+        // only the nonlinear columns are evaluated at each call. The constants are copied from
+        // the NLP's own array where one was made ahead ([`ElementNlp::prepare`], the fixed
+        // schedule's), else evaluated into Ipopt's: keeping a copy at the first call cost the
+        // relaxation's first call 200-320 us at N = 1,170 (the copy's 59 fresh pages on this
+        // VM). They are checked finite once, then only the nonlinear values are.
         self.ensure_halves();
-        let Some(c) = &self.jac_const else {
-            self.constant_columns(x, v);
-            self.jac_columns::<true>(x, v);
-            return ipopt::all_finite(v);
-        };
-        if let Some(Halves { m, jcut: Some(cut), .. }) = &self.halves {
-            // each half copies its own constant columns, then assigns its nonlinear ones
-            let (vp, len) = (v.as_mut_ptr(), v.len());
-            let (a, b) = self.elements.split_at(*m);
-            let half = |els: &[Element], r: std::ops::Range<usize>, mut sink: Sink| {
-                assert!(r.end <= sink.len && c.len() == sink.len);
-                if !kept {
-                    // SAFETY: in bounds; the two ranges are disjoint and only this half writes
-                    // its slots (the Halves invariant)
-                    unsafe { std::ptr::copy_nonoverlapping(c.as_ptr().add(r.start), sink.v.add(r.start), r.len()) };
+        let fresh = !kept;
+        let copy = self.jac_const.as_deref().filter(|_| fresh);
+        let check = fresh && copy.is_none() && !self.jac_const_finite;
+        // one part's constants (copied or evaluated, into its slots `r`) if `v` lacks them,
+        // then its nonlinear columns; whether a value is not finite
+        let part = |els: &[Element], r: std::ops::Range<usize>, mut sink: Sink| {
+            assert!(r.end <= sink.len && copy.is_none_or(|c| c.len() == sink.len));
+            // SAFETY (all three blocks): in bounds; where two parts run at once their ranges
+            // are disjoint and each writes only its own slots (the Halves invariant)
+            if fresh {
+                match copy {
+                    Some(c) => unsafe {
+                        std::ptr::copy_nonoverlapping(c.as_ptr().add(r.start), sink.v.add(r.start), r.len())
+                    },
+                    None => {
+                        unsafe { std::ptr::write_bytes(sink.v.add(r.start), 0, r.len()) };
+                        self.jac_columns_in::<false>(els, x, &mut sink);
+                    }
                 }
-                self.jac_columns_in::<true>(els, x, &mut sink);
-                sink.bad
-            };
-            let (s0, s1) = (Sink::to(vp, len), Sink::to(vp, len));
-            let (bad0, bad1) = crate::par::join(|| half(a, 0..*cut, s0), || half(b, *cut..len, s1));
-            return !(bad0 || bad1);
+            }
+            let bad_const =
+                check && !ipopt::all_finite(unsafe { std::slice::from_raw_parts(sink.v.add(r.start), r.len()) });
+            self.jac_columns_in::<true>(els, x, &mut sink);
+            sink.bad || bad_const
+        };
+        let (vp, len) = (v.as_mut_ptr(), v.len());
+        let bad = match &self.halves {
+            Some(Halves { m, jcut: Some(cut), .. }) => {
+                let (a, b) = self.elements.split_at(*m);
+                let (s0, s1) = (Sink::to(vp, len), Sink::to(vp, len));
+                let (bad0, bad1) = crate::par::join(|| part(a, 0..*cut, s0), || part(b, *cut..len, s1));
+                bad0 || bad1
+            }
+            None => part(&self.elements, 0..len, Sink::to(vp, len)),
+            Some(_) => {
+                // halves whose slots interleave: the constants over the whole array, then the
+                // nonlinear columns in halves
+                if fresh {
+                    match copy {
+                        Some(c) => v.copy_from_slice(c),
+                        None => {
+                            v.fill(0.0);
+                            self.jac_columns::<false>(x, v);
+                        }
+                    }
+                }
+                let bad_const = check && !ipopt::all_finite(v);
+                self.jac_columns::<true>(x, v) || bad_const
+            }
+        };
+        if check && !bad {
+            self.jac_const_finite = true;
         }
-        if !kept {
-            v.copy_from_slice(c);
-        }
-        !self.jac_columns::<true>(x, v)
+        !bad
     }
     fn hess_values_at(&mut self, x: &[f64], sigma: f64, lambda: &[f64], v: &mut [f64]) {
         v.iter_mut().for_each(|a| *a = 0.0);
@@ -1466,32 +1502,41 @@ impl ElementNlp {
             }
         }
         // Jacobian slots and constraint rows are never shared (each row is one element's):
-        // checked, since the halves write them unsynchronized
-        // owner of each constraint row (first) and Jacobian slot (after them)
+        // checked, since the halves write them unsynchronized. The builder numbers both element
+        // by element, so the first half's all come before the second's: their ranges settle
+        // it; only where they overlap is every row and slot checked
         let nr = self.gl.len();
-        let mut owner = vec![u8::MAX; nr + self.jac_rows.len()];
-        for (half, els) in [&self.elements[..m], &self.elements[m..]].into_iter().enumerate() {
+        let span = |els: &[Element]| {
+            let (mut rows, mut slots) = ((usize::MAX, 0), (usize::MAX, 0));
             for e in els.iter().filter(|e| !e.objective) {
+                if e.nrows > 0 {
+                    rows = (rows.0.min(e.row0), rows.1.max(e.row0 + e.nrows as usize));
+                }
                 let js = &self.jslot[e.js0 as usize..e.js0 as usize + e.nrows as usize * e.nv as usize];
-                let rows = e.row0..e.row0 + e.nrows as usize;
-                for i in rows.chain(js.iter().filter(|&&s| s != NO_SLOT).map(|&s| nr + s as usize)) {
-                    if owner[i] != u8::MAX && owner[i] != half as u8 {
-                        return;
+                for &s in js.iter().filter(|&&s| s != NO_SLOT) {
+                    slots = (slots.0.min(s as usize), slots.1.max(s as usize + 1));
+                }
+            }
+            (rows, slots)
+        };
+        let ((r0, s0), (r1, s1)) = (span(&self.elements[..m]), span(&self.elements[m..]));
+        let jcut = (s0.1 <= s1.0 && s1.0 <= self.jac_rows.len()).then_some(s1.0);
+        if !(r0.1 <= r1.0 && jcut.is_some()) {
+            // owner of each constraint row (first) and Jacobian slot (after them)
+            let mut owner = vec![u8::MAX; nr + self.jac_rows.len()];
+            for (half, els) in [&self.elements[..m], &self.elements[m..]].into_iter().enumerate() {
+                for e in els.iter().filter(|e| !e.objective) {
+                    let js = &self.jslot[e.js0 as usize..e.js0 as usize + e.nrows as usize * e.nv as usize];
+                    let rows = e.row0..e.row0 + e.nrows as usize;
+                    for i in rows.chain(js.iter().filter(|&&s| s != NO_SLOT).map(|&s| nr + s as usize)) {
+                        if owner[i] != u8::MAX && owner[i] != half as u8 {
+                            return;
+                        }
+                        owner[i] = half as u8;
                     }
-                    owner[i] = half as u8;
                 }
             }
         }
-        let slots = |els: &[Element]| {
-            els.iter()
-                .flat_map(|e| &self.jslot[e.js0 as usize..e.js0 as usize + e.nrows as usize * e.nv as usize])
-                .filter(|&&s| s != NO_SLOT)
-                .fold((usize::MAX, 0), |(lo, hi), &s| {
-                    (lo.min(s as usize), hi.max(s as usize + 1))
-                })
-        };
-        let ((_, hi0), (lo1, _)) = (slots(&self.elements[..m]), slots(&self.elements[m..]));
-        let jcut = (hi0 <= lo1 && lo1 <= self.jac_rows.len()).then_some(lo1);
         self.halves = Some(Halves { m, shared, jcut });
     }
     /// The constraint rows of the elements `els` (each row is one element's).
