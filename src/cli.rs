@@ -1,5 +1,6 @@
 //! Command line: arguments -> a resolved run, the subcommands, JSON and exit codes
-//! (0 success, 1 ran but the result is not what was asked, 2 bad input or usage, 130 Ctrl-C).
+//! (0 success, 1 ran but the result is not what was asked, 2 bad input or usage, 130
+//! interrupted: Ctrl-C, SIGTERM or SIGHUP).
 
 use crate::ipopt::OptValue;
 use crate::mux::build::initial_guess;
@@ -12,7 +13,7 @@ use clap::{Parser, Subcommand};
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 /// Optimal multiplexed control of plant ensembles on matrix Lie groups.
@@ -22,7 +23,7 @@ use std::time::Instant;
     version,
     about,
     long_about = None,
-    after_help = "Exit codes: 0 success (converged, feasible, multiplexed / verdict pass); 1 ran, but the result is not that; 2 bad input or usage; 130 interrupted (Ctrl-C).\nThe README is the manual: scenario keys, output columns and fields, how to read the verify report."
+    after_help = "Exit codes: 0 success (converged, feasible, multiplexed / verdict pass); 1 ran, but the result is not that; 2 bad input or usage; 130 interrupted (Ctrl-C, SIGTERM, SIGHUP).\nThe README is the manual: scenario keys, output columns and fields, how to read the verify report."
 )]
 pub struct Cli {
     /// Subcommand.
@@ -218,9 +219,14 @@ pub fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
+    // SIGINT (Ctrl-C), SIGTERM (`timeout`, a CI runner cancelling a job) and SIGHUP alike: a
+    // solve stops at its next iteration and writes the iterate there, a batch passes it on to
+    // the solves it runs and starts no more; a second signal, or the first in a command that
+    // has nothing to stop, is an exit at once, without the files not yet in place
     let _ = ctrlc::set_handler(|| {
-        if INTERRUPTED.swap(true, Ordering::SeqCst) {
-            // a second Ctrl-C: out now, without the files not yet in place
+        let again = INTERRUPTED.swap(true, Ordering::SeqCst);
+        signal_children();
+        if again || !STOPS_AT_ITERATION.load(Ordering::SeqCst) {
             output::remove_staged();
             std::process::exit(130);
         }
@@ -234,10 +240,78 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// The command in progress stops at a solve's next iteration when interrupted (solve, batch);
+/// the others exit at the signal.
+static STOPS_AT_ITERATION: AtomicBool = AtomicBool::new(false);
+
+/// The solves a batch runs (process ids; each in a process group of its own, so that a
+/// terminal's Ctrl-C reaches them only through here, once).
+static CHILDREN: std::sync::Mutex<Vec<u32>> = std::sync::Mutex::new(Vec::new());
+
+/// Pass an interruption on to the batch's running solves (SIGINT: each stops at its next
+/// iteration and writes its iterate; a second one exits at once).
+fn signal_children() {
+    if let Ok(c) = CHILDREN.lock() {
+        for &pid in c.iter() {
+            // SAFETY: kill(2) on a child of ours that has not been reaped yet (it leaves the
+            // list before `run_child` reaps it), so the id is still its own
+            unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
+        }
+    }
+}
+
+/// Run one solve of a batch: its exit code, stdout and stderr; None when the batch was
+/// interrupted before it started. The child is listed in [`CHILDREN`] from its start until it
+/// has exited and before it is reaped.
+fn run_child(mut cmd: std::process::Command) -> std::io::Result<Option<(Option<i32>, Vec<u8>, Vec<u8>)>> {
+    use std::io::Read;
+    use std::os::unix::process::CommandExt;
+    use std::process::Stdio;
+    cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).process_group(0);
+    let mut child = {
+        // checked and started under the lock: a signal that comes meanwhile is passed on to
+        // this child once it is listed, one that came before starts nothing
+        let mut list = CHILDREN.lock().unwrap_or_else(|e| e.into_inner());
+        if INTERRUPTED.load(Ordering::SeqCst) {
+            return Ok(None);
+        }
+        let c = cmd.spawn()?;
+        list.push(c.id());
+        c
+    };
+    let pid = child.id();
+    let take = |p: Option<Box<dyn Read + Send>>| {
+        std::thread::spawn(move || {
+            let mut v = Vec::new();
+            if let Some(mut p) = p {
+                let _ = p.read_to_end(&mut v);
+            }
+            v
+        })
+    };
+    let out = take(child.stdout.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
+    let err = take(child.stderr.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
+    // wait for the exit without reaping (the id stays the child's), unlist it, then reap
+    // SAFETY: waitid(2) with WNOWAIT on our own child; `info` is written by the kernel
+    unsafe {
+        let mut info: libc::siginfo_t = std::mem::zeroed();
+        while libc::waitid(libc::P_PID, pid as libc::id_t, &mut info, libc::WEXITED | libc::WNOWAIT) != 0
+            && std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted
+        {}
+    }
+    if let Ok(mut list) = CHILDREN.lock() {
+        list.retain(|&p| p != pid);
+    }
+    let status = child.wait()?;
+    let (out, err) = (out.join().unwrap_or_default(), err.join().unwrap_or_default());
+    Ok(Some((status.code(), out, err)))
+}
+
 /// Run a parsed command; Err is a bad input (exit 2).
 pub fn run(cli: Cli) -> Result<u8, InputError> {
     match cli.cmd {
         Cmd::Solve(a) => {
+            STOPS_AT_ITERATION.store(true, Ordering::SeqCst);
             if a.scenarios.len() == 1 && a.jobs <= 1 {
                 solve(a)
             } else {
@@ -835,12 +909,17 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
     let queue = std::sync::Mutex::new((0..n).collect::<std::collections::VecDeque<usize>>());
     let results: std::sync::Mutex<Vec<Option<(i32, Value, f64)>>> = std::sync::Mutex::new(vec![None; n]);
     // a JSON line standard output did not take (other than a reader gone away): exit 1 at least
-    let unwritten = std::sync::atomic::AtomicBool::new(false);
+    let unwritten = AtomicBool::new(false);
     let t0 = Instant::now();
     std::thread::scope(|sc| {
         for _ in 0..a.jobs.min(n) {
             sc.spawn(|| {
-                while let Some(i) = queue.lock().ok().and_then(|mut q| q.pop_front()) {
+                while let Some(i) = queue
+                    .lock()
+                    .ok()
+                    .filter(|_| !INTERRUPTED.load(Ordering::SeqCst))
+                    .and_then(|mut q| q.pop_front())
+                {
                 let mut cmd = std::process::Command::new(&exe);
                 cmd.arg("solve").arg(&a.scenarios[i]).arg("--out-dir").arg(&a.out_dir).arg("--json").arg("--quiet").arg("--stem").arg(&stems[i]);
                 if let Some(m) = &a.method {
@@ -873,13 +952,14 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
                     cmd.arg("--plot");
                 }
                 let ts = Instant::now();
-                let out = cmd.stderr(std::process::Stdio::piped()).output();
-                let (code, v) = match out {
-                    Ok(o) => {
-                        let code = o.status.code().unwrap_or(130);
-                        let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_string();
+                let (code, v) = match run_child(cmd) {
+                    // interrupted before it started: left "not run"
+                    Ok(None) => break,
+                    Ok(Some((code, stdout, stderr))) => {
+                        let code = code.unwrap_or(130);
+                        let line = String::from_utf8_lossy(&stdout).lines().last().unwrap_or("").to_string();
                         let v = serde_json::from_str::<Value>(&line).unwrap_or_else(|_| {
-                            let err = String::from_utf8_lossy(&o.stderr).trim().to_string();
+                            let err = String::from_utf8_lossy(&stderr).trim().to_string();
                             json!({"scenario_file": a.scenarios[i].display().to_string(), "status": "error", "error": err})
                         });
                         (code, v)
@@ -914,7 +994,9 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
         "exit"
     );
     for (i, r) in results.iter().enumerate() {
-        let (code, v, wall) = r.clone().unwrap_or((2, json!({"status": "not run"}), 0.0));
+        // not run: the batch was interrupted first (130), else its worker ended early (2)
+        let not_run = if INTERRUPTED.load(Ordering::SeqCst) { 130 } else { 2 };
+        let (code, v, wall) = r.clone().unwrap_or((not_run, json!({"status": "not run"}), 0.0));
         let code = if code == 130 { 130 } else { code };
         worst = if worst == 130 || code == 130 {
             130

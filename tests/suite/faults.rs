@@ -74,45 +74,104 @@ fn unreachable_final_state_is_reported_infeasible_with_the_violated_constraints(
 
 #[test]
 fn sigint_writes_the_interrupted_iterate_and_keeps_the_earlier_result() {
-    let t = Tmp::new("sigint");
-    let scen = scenario("two_uw_vehicles.toml");
-    // an earlier complete result of the same name
-    std::fs::write(t.path("two_uw_vehicles.csv"), "earlier result\n").unwrap();
-    let child = std::process::Command::new(bin())
-        .args([
-            "solve",
-            scen.to_str().unwrap(),
-            "--out-dir",
-            t.0.to_str().unwrap(),
-            "--quiet",
-            "--method",
-            "zstate",
-        ])
-        .spawn()
-        .unwrap();
-    std::thread::sleep(std::time::Duration::from_millis(1500));
-    let st = std::process::Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(st.success());
-    let out = child.wait_with_output().unwrap();
-    assert_eq!(out.status.code(), Some(130));
-    assert_eq!(
-        std::fs::read_to_string(t.path("two_uw_vehicles.csv")).unwrap(),
-        "earlier result\n"
-    );
-    let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(t.path("two_uw_vehicles.interrupted.json")).unwrap()).unwrap();
-    assert_eq!(meta["status"], "interrupted");
-    assert!(t.path("two_uw_vehicles.interrupted.csv").exists());
-    // no temporary files left behind
-    let left: Vec<_> = std::fs::read_dir(&t.0)
+    // SIGTERM (`timeout`, a CI runner cancelling a job) and SIGHUP are taken as Ctrl-C is
+    for sig in ["-INT", "-TERM", "-HUP"] {
+        let t = Tmp::new(&format!("sigint{sig}"));
+        let scen = scenario("two_uw_vehicles.toml");
+        // an earlier complete result of the same name
+        std::fs::write(t.path("two_uw_vehicles.csv"), "earlier result\n").unwrap();
+        let child = std::process::Command::new(bin())
+            .args([
+                "solve",
+                scen.to_str().unwrap(),
+                "--out-dir",
+                t.0.to_str().unwrap(),
+                "--quiet",
+                "--method",
+                "zstate",
+            ])
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(1500));
+        let st = std::process::Command::new("kill")
+            .args([sig, &child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(st.success());
+        let out = child.wait_with_output().unwrap();
+        assert_eq!(out.status.code(), Some(130), "{sig}");
+        assert_eq!(
+            std::fs::read_to_string(t.path("two_uw_vehicles.csv")).unwrap(),
+            "earlier result\n"
+        );
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(t.path("two_uw_vehicles.interrupted.json")).unwrap())
+                .unwrap();
+        assert_eq!(meta["status"], "interrupted", "{sig}");
+        assert!(t.path("two_uw_vehicles.interrupted.csv").exists());
+        // no temporary files left behind
+        assert_eq!(temporaries(&t.0), 0, "{sig}");
+    }
+}
+
+/// Temporary files left in `dir` (written files are staged as `.NAME.tmp-PID`).
+fn temporaries(dir: &std::path::Path) -> usize {
+    std::fs::read_dir(dir)
         .unwrap()
         .filter_map(|e| e.ok())
         .filter(|e| e.file_name().to_string_lossy().contains(".tmp-"))
+        .count()
+}
+
+/// An interrupted batch stops: the solve running passes the interruption on (its iterate is
+/// written as `.interrupted.*`), the ones not yet started are not started ("not run"), exit
+/// 130. The signal goes to the batch process alone, as a CI runner or `kill` sends it (a
+/// terminal's Ctrl-C reaches the whole group, and the batch's solves run in groups of their
+/// own, so they get it once, from the batch).
+#[test]
+fn an_interrupted_batch_stops_the_solve_running_and_starts_no_other() {
+    let t = Tmp::new("batch-int");
+    let text = std::fs::read_to_string(scenario("two_uw_vehicles.toml")).unwrap();
+    let files: Vec<std::path::PathBuf> = (1..=3)
+        .map(|k| {
+            let p = t.path(&format!("v{k}.toml"));
+            std::fs::write(&p, &text).unwrap();
+            p
+        })
         .collect();
-    assert!(left.is_empty());
+    let out = t.path("out");
+    let mut args: Vec<&str> = vec!["solve"];
+    args.extend(files.iter().map(|p| p.to_str().unwrap()));
+    args.extend(["--out-dir", out.to_str().unwrap(), "--method", "zstate", "--jobs", "1"]);
+    let child = std::process::Command::new(bin())
+        .args(&args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    let t0 = std::time::Instant::now();
+    assert!(
+        std::process::Command::new("kill")
+            .args(["-INT", &child.id().to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let o = child.wait_with_output().unwrap();
+    let e = stderr(&o);
+    assert_eq!(code(&o), 130, "{e}");
+    assert!(
+        t0.elapsed().as_secs_f64() < 20.0,
+        "the batch went on for {:?}",
+        t0.elapsed()
+    );
+    assert!(out.join("v1.interrupted.json").exists(), "{e}");
+    for k in [2, 3] {
+        assert!(!out.join(format!("v{k}.json")).exists() && !out.join(format!("v{k}.interrupted.json")).exists());
+    }
+    assert_eq!(e.matches("not run").count(), 2, "{e}");
+    assert_eq!(temporaries(&out), 0);
 }
 
 #[test]
