@@ -263,7 +263,7 @@ fn signal_children() {
 /// Run one solve of a batch: its exit code, stdout and stderr; None when the batch was
 /// interrupted before it started. The child is listed in [`CHILDREN`] from its start until it
 /// has exited and before it is reaped.
-fn run_child(mut cmd: std::process::Command) -> std::io::Result<Option<(Option<i32>, Vec<u8>, Vec<u8>)>> {
+fn run_child(mut cmd: std::process::Command) -> std::io::Result<Option<(std::process::ExitStatus, Vec<u8>, Vec<u8>)>> {
     use std::io::Read;
     use std::os::unix::process::CommandExt;
     use std::process::Stdio;
@@ -304,7 +304,7 @@ fn run_child(mut cmd: std::process::Command) -> std::io::Result<Option<(Option<i
     }
     let status = child.wait()?;
     let (out, err) = (out.join().unwrap_or_default(), err.join().unwrap_or_default());
-    Ok(Some((status.code(), out, err)))
+    Ok(Some((status, out, err)))
 }
 
 /// Run a parsed command; Err is a bad input (exit 2).
@@ -955,15 +955,29 @@ fn batch(a: SolveArgs) -> Result<u8, InputError> {
                 let (code, v) = match run_child(cmd) {
                     // interrupted before it started: left "not run"
                     Ok(None) => break,
-                    Ok(Some((code, stdout, stderr))) => {
-                        let code = code.unwrap_or(130);
-                        let line = String::from_utf8_lossy(&stdout).lines().last().unwrap_or("").to_string();
-                        let v = serde_json::from_str::<Value>(&line).unwrap_or_else(|_| {
-                            let err = String::from_utf8_lossy(&stderr).trim().to_string();
-                            json!({"scenario_file": a.scenarios[i].display().to_string(), "status": "error", "error": err})
-                        });
-                        (code, v)
-                    }
+                    Ok(Some((status, stdout, stderr))) => match status.code() {
+                        Some(code) => {
+                            let line = String::from_utf8_lossy(&stdout).lines().last().unwrap_or("").to_string();
+                            let v = serde_json::from_str::<Value>(&line).unwrap_or_else(|_| {
+                                let err = String::from_utf8_lossy(&stderr).trim().to_string();
+                                json!({"scenario_file": a.scenarios[i].display().to_string(), "status": "error", "error": err})
+                            });
+                            (code, v)
+                        }
+                        // killed from outside (the solves handle SIGINT, SIGTERM and SIGHUP
+                        // themselves): an error naming the signal, not an interruption
+                        None => {
+                            use std::os::unix::process::ExitStatusExt;
+                            let sig = status.signal().unwrap_or(0);
+                            let why = match sig {
+                                libc::SIGKILL => " (SIGKILL: sent from outside, or by the kernel when memory ran out)",
+                                libc::SIGSEGV | libc::SIGBUS | libc::SIGILL | libc::SIGABRT => " (a crash: please report it with the scenario)",
+                                _ => "",
+                            };
+                            let err = format!("the solve was killed by signal {sig}{why}");
+                            (1, json!({"scenario_file": a.scenarios[i].display().to_string(), "status": "error", "error": err}))
+                        }
+                    },
                     Err(e) => (2, json!({"scenario_file": a.scenarios[i].display().to_string(), "status": "error", "error": e.to_string()})),
                 };
                 let wall = ts.elapsed().as_secs_f64();

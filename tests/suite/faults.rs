@@ -228,3 +228,66 @@ fn batch_outputs_never_collide() {
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     assert!(out.join("a-s.csv").exists() && out.join("b-s.csv").exists());
 }
+
+/// A solve of a batch killed from outside (SIGKILL, as the kernel's out-of-memory killer
+/// sends it) is an error that names the signal, exit 1, not an interruption (130); the batch
+/// goes on with the others.
+#[test]
+fn a_batch_solve_killed_from_outside_is_an_error_naming_the_signal() {
+    let t = Tmp::new("batch-kill");
+    let long = t.path("long.toml");
+    std::fs::write(
+        &long,
+        std::fs::read_to_string(scenario("two_uw_vehicles.toml")).unwrap(),
+    )
+    .unwrap();
+    let quick = scenario("quick_satellites.toml");
+    let out = t.path("out");
+    let child = std::process::Command::new(bin())
+        .args([
+            "solve",
+            long.to_str().unwrap(),
+            quick.to_str().unwrap(),
+            "--out-dir",
+            out.to_str().unwrap(),
+        ])
+        .args(["--method", "zstate", "--jobs", "1", "--json"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // the batch's solve of the first scenario: a child process of the batch
+    let t0 = std::time::Instant::now();
+    let solve = loop {
+        let kids: Vec<String> = std::fs::read_dir(format!("/proc/{}/task", child.id()))
+            .unwrap()
+            .filter_map(|e| std::fs::read_to_string(e.ok()?.path().join("children")).ok())
+            .flat_map(|s| s.split_whitespace().map(str::to_string).collect::<Vec<_>>())
+            .collect();
+        if let Some(k) = kids.first() {
+            break k.clone();
+        }
+        assert!(t0.elapsed().as_secs() < 20, "no solve started");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    assert!(
+        std::process::Command::new("kill")
+            .args(["-KILL", &solve])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let o = child.wait_with_output().unwrap();
+    let e = stderr(&o);
+    assert_eq!(code(&o), 1, "{e}");
+    assert!(e.contains("killed by signal 9"), "{e}");
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    assert_eq!(lines[0]["status"], "error");
+    assert!(lines[0]["error"].as_str().unwrap().contains("SIGKILL"));
+    assert!(out.join("quick_satellites.json").exists());
+}
