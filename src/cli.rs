@@ -251,27 +251,40 @@ static CHILDREN: std::sync::Mutex<Vec<u32>> = std::sync::Mutex::new(Vec::new());
 /// Pass an interruption on to the batch's running solves (SIGINT: each stops at its next
 /// iteration and writes its iterate; a second one exits at once).
 fn signal_children() {
-    if let Ok(c) = CHILDREN.lock() {
-        for &pid in c.iter() {
-            // SAFETY: kill(2) on a child of ours that has not been reaped yet (it leaves the
-            // list before `run_child` reaps it), so the id is still its own
-            unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
-        }
+    for &pid in children().iter() {
+        // SAFETY: kill(2) on a child of ours that has not been reaped yet (it leaves the list
+        // before `run_child` reaps it), so the id is still its own
+        unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
     }
+}
+
+/// [`CHILDREN`], locked (a worker that panicked holding it left a list still right).
+fn children() -> std::sync::MutexGuard<'static, Vec<u32>> {
+    CHILDREN.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// All of `p` (a child's stdout or stderr), read on a thread of its own.
+fn drain<R: std::io::Read + Send + 'static>(p: Option<R>) -> std::thread::JoinHandle<Vec<u8>> {
+    std::thread::spawn(move || {
+        let mut v = Vec::new();
+        if let Some(mut p) = p {
+            let _ = p.read_to_end(&mut v);
+        }
+        v
+    })
 }
 
 /// Run one solve of a batch: its exit code, stdout and stderr; None when the batch was
 /// interrupted before it started. The child is listed in [`CHILDREN`] from its start until it
 /// has exited and before it is reaped.
 fn run_child(mut cmd: std::process::Command) -> std::io::Result<Option<(std::process::ExitStatus, Vec<u8>, Vec<u8>)>> {
-    use std::io::Read;
     use std::os::unix::process::CommandExt;
     use std::process::Stdio;
     cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).process_group(0);
     let mut child = {
         // checked and started under the lock: a signal that comes meanwhile is passed on to
         // this child once it is listed, one that came before starts nothing
-        let mut list = CHILDREN.lock().unwrap_or_else(|e| e.into_inner());
+        let mut list = children();
         if INTERRUPTED.load(Ordering::SeqCst) {
             return Ok(None);
         }
@@ -280,17 +293,7 @@ fn run_child(mut cmd: std::process::Command) -> std::io::Result<Option<(std::pro
         c
     };
     let pid = child.id();
-    let take = |p: Option<Box<dyn Read + Send>>| {
-        std::thread::spawn(move || {
-            let mut v = Vec::new();
-            if let Some(mut p) = p {
-                let _ = p.read_to_end(&mut v);
-            }
-            v
-        })
-    };
-    let out = take(child.stdout.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
-    let err = take(child.stderr.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
+    let (out, err) = (drain(child.stdout.take()), drain(child.stderr.take()));
     // wait for the exit without reaping (the id stays the child's), unlist it, then reap
     // SAFETY: waitid(2) with WNOWAIT on our own child; `info` is written by the kernel
     unsafe {
@@ -299,9 +302,7 @@ fn run_child(mut cmd: std::process::Command) -> std::io::Result<Option<(std::pro
             && std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted
         {}
     }
-    if let Ok(mut list) = CHILDREN.lock() {
-        list.retain(|&p| p != pid);
-    }
+    children().retain(|&p| p != pid);
     let status = child.wait()?;
     let (out, err) = (out.join().unwrap_or_default(), err.join().unwrap_or_default());
     Ok(Some((status, out, err)))
