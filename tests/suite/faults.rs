@@ -93,11 +93,7 @@ fn sigint_writes_the_interrupted_iterate_and_keeps_the_earlier_result() {
             .spawn()
             .unwrap();
         std::thread::sleep(std::time::Duration::from_millis(1500));
-        let st = std::process::Command::new("kill")
-            .args([sig, &child.id().to_string()])
-            .status()
-            .unwrap();
-        assert!(st.success());
+        kill(sig, &child.id().to_string());
         let out = child.wait_with_output().unwrap();
         assert_eq!(out.status.code(), Some(130), "{sig}");
         assert_eq!(
@@ -112,6 +108,12 @@ fn sigint_writes_the_interrupted_iterate_and_keeps_the_earlier_result() {
         // no temporary files left behind
         assert_eq!(temporaries(&t.0), 0, "{sig}");
     }
+}
+
+/// `kill SIG PID`, which must succeed.
+fn kill(sig: &str, pid: &str) {
+    let st = std::process::Command::new("kill").args([sig, pid]).status().unwrap();
+    assert!(st.success(), "kill {sig} {pid}: {st}");
 }
 
 /// Temporary files left in `dir` (written files are staged as `.NAME.tmp-PID`).
@@ -151,13 +153,7 @@ fn an_interrupted_batch_stops_the_solve_running_and_starts_no_other() {
         .unwrap();
     std::thread::sleep(std::time::Duration::from_millis(1500));
     let t0 = std::time::Instant::now();
-    assert!(
-        std::process::Command::new("kill")
-            .args(["-INT", &child.id().to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
+    kill("-INT", &child.id().to_string());
     let o = child.wait_with_output().unwrap();
     let e = stderr(&o);
     assert_eq!(code(&o), 130, "{e}");
@@ -271,13 +267,7 @@ fn a_batch_solve_killed_from_outside_is_an_error_naming_the_signal() {
         std::thread::sleep(std::time::Duration::from_millis(20));
     };
     std::thread::sleep(std::time::Duration::from_millis(500));
-    assert!(
-        std::process::Command::new("kill")
-            .args(["-KILL", &solve])
-            .status()
-            .unwrap()
-            .success()
-    );
+    kill("-KILL", &solve);
     let o = child.wait_with_output().unwrap();
     let e = stderr(&o);
     assert_eq!(code(&o), 1, "{e}");
