@@ -281,6 +281,25 @@ fn run_child(mut cmd: std::process::Command) -> std::io::Result<Option<(std::pro
     use std::os::unix::process::CommandExt;
     use std::process::Stdio;
     cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).process_group(0);
+    // the child is told when the batch is gone, however the batch ended (its own process
+    // group no longer shares a `kill -9 -PGID` or an out-of-memory kill of the batch):
+    // SIGUSR1, which a solve takes as an interruption however often it comes ([`batch_gone`];
+    // the kernel sends the signal again each time the child passes to another of the batch's
+    // threads as they die, and a second SIGTERM would be an exit at once)
+    let batch = std::process::id() as libc::pid_t;
+    // SAFETY: only async-signal-safe calls (prctl, getppid) between fork and exec
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGUSR1) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // the batch died before the request took effect
+            if libc::getppid() != batch {
+                return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
+            }
+            Ok(())
+        });
+    }
     let mut child = {
         // checked and started under the lock: a signal that comes meanwhile is passed on to
         // this child once it is listed, one that came before starts nothing
@@ -308,11 +327,25 @@ fn run_child(mut cmd: std::process::Command) -> std::io::Result<Option<(std::pro
     Ok(Some((status, out, err)))
 }
 
+/// SIGUSR1 in a solve: the batch that started it is gone; stop at the next iteration as on a
+/// first Ctrl-C (a store to an atomic: async-signal-safe), however often it comes.
+extern "C" fn batch_gone(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
 /// Run a parsed command; Err is a bad input (exit 2).
 pub fn run(cli: Cli) -> Result<u8, InputError> {
     match cli.cmd {
         Cmd::Solve(a) => {
             STOPS_AT_ITERATION.store(true, Ordering::SeqCst);
+            // SAFETY: installs a handler that only stores to an atomic
+            unsafe {
+                let mut sa: libc::sigaction = std::mem::zeroed();
+                sa.sa_sigaction = batch_gone as extern "C" fn(libc::c_int) as libc::sighandler_t;
+                sa.sa_flags = libc::SA_RESTART;
+                libc::sigemptyset(&mut sa.sa_mask);
+                libc::sigaction(libc::SIGUSR1, &sa, std::ptr::null_mut());
+            }
             if a.scenarios.len() == 1 && a.jobs <= 1 {
                 solve(a)
             } else {

@@ -225,6 +225,65 @@ fn batch_outputs_never_collide() {
     assert!(out.join("a-s.csv").exists() && out.join("b-s.csv").exists());
 }
 
+/// The process id of the first solve a batch (process `batch`) starts, once it has.
+fn first_solve_of(batch: u32) -> String {
+    let t0 = std::time::Instant::now();
+    loop {
+        let kids: Vec<String> = std::fs::read_dir(format!("/proc/{batch}/task"))
+            .unwrap()
+            .filter_map(|e| std::fs::read_to_string(e.ok()?.path().join("children")).ok())
+            .flat_map(|s| s.split_whitespace().map(str::to_string).collect::<Vec<_>>())
+            .collect();
+        if let Some(k) = kids.first() {
+            return k.clone();
+        }
+        assert!(t0.elapsed().as_secs() < 20, "no solve started");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+/// A batch killed outright (SIGKILL: `kill -9`, the out-of-memory killer) leaves no solve
+/// running on its own: the one it ran is told by the kernel (a parent-death signal), stops at
+/// its next iteration and writes its iterate; no other starts.
+#[test]
+fn a_solve_whose_batch_is_killed_writes_its_iterate_and_ends() {
+    let t = Tmp::new("batch-gone");
+    let text = std::fs::read_to_string(scenario("two_uw_vehicles.toml")).unwrap();
+    let files: Vec<std::path::PathBuf> = (1..=2)
+        .map(|k| {
+            let p = t.path(&format!("w{k}.toml"));
+            std::fs::write(&p, &text).unwrap();
+            p
+        })
+        .collect();
+    let out = t.path("out");
+    let mut child = std::process::Command::new(bin())
+        .args(["solve", files[0].to_str().unwrap(), files[1].to_str().unwrap()])
+        .args(["--out-dir", out.to_str().unwrap(), "--method", "zstate", "--jobs", "1"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let solve = first_solve_of(child.id());
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    kill("-KILL", &child.id().to_string());
+    let _ = child.wait();
+    // the solve, now an orphan, ends by itself
+    let t0 = std::time::Instant::now();
+    let alive = || {
+        std::fs::read_to_string(format!("/proc/{solve}/stat"))
+            .map(|s| !s.rsplit(')').next().unwrap_or("").trim_start().starts_with('Z'))
+            .unwrap_or(false)
+    };
+    while alive() {
+        assert!(t0.elapsed().as_secs() < 30, "the solve went on without its batch");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    assert!(out.join("w1.interrupted.json").exists(), "no iterate written");
+    assert!(!out.join("w2.json").exists() && !out.join("w2.interrupted.json").exists());
+    assert_eq!(temporaries(&out), 0);
+}
+
 /// A solve of a batch killed from outside (SIGKILL, as the kernel's out-of-memory killer
 /// sends it) is an error that names the signal, exit 1, not an interruption (130); the batch
 /// goes on with the others.
@@ -252,20 +311,7 @@ fn a_batch_solve_killed_from_outside_is_an_error_naming_the_signal() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    // the batch's solve of the first scenario: a child process of the batch
-    let t0 = std::time::Instant::now();
-    let solve = loop {
-        let kids: Vec<String> = std::fs::read_dir(format!("/proc/{}/task", child.id()))
-            .unwrap()
-            .filter_map(|e| std::fs::read_to_string(e.ok()?.path().join("children")).ok())
-            .flat_map(|s| s.split_whitespace().map(str::to_string).collect::<Vec<_>>())
-            .collect();
-        if let Some(k) = kids.first() {
-            break k.clone();
-        }
-        assert!(t0.elapsed().as_secs() < 20, "no solve started");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    };
+    let solve = first_solve_of(child.id());
     std::thread::sleep(std::time::Duration::from_millis(500));
     kill("-KILL", &solve);
     let o = child.wait_with_output().unwrap();
