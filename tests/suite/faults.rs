@@ -125,6 +125,19 @@ fn temporaries(dir: &std::path::Path) -> usize {
         .count()
 }
 
+/// `n` copies of the paper's vehicles in `t`, `{stem}1.toml` on (a batch needs distinct stems;
+/// with `--method zstate` each solve runs for seconds).
+fn vehicle_copies(t: &Tmp, stem: &str, n: usize) -> Vec<std::path::PathBuf> {
+    let text = std::fs::read_to_string(scenario("two_uw_vehicles.toml")).unwrap();
+    (1..=n)
+        .map(|k| {
+            let p = t.path(&format!("{stem}{k}.toml"));
+            std::fs::write(&p, &text).unwrap();
+            p
+        })
+        .collect()
+}
+
 /// An interrupted batch stops: the solve running passes the interruption on (its iterate is
 /// written as `.interrupted.*`), the ones not yet started are not started ("not run"), exit
 /// 130. The signal goes to the batch process alone, as a CI runner or `kill` sends it (a
@@ -133,14 +146,7 @@ fn temporaries(dir: &std::path::Path) -> usize {
 #[test]
 fn an_interrupted_batch_stops_the_solve_running_and_starts_no_other() {
     let t = Tmp::new("batch-int");
-    let text = std::fs::read_to_string(scenario("two_uw_vehicles.toml")).unwrap();
-    let files: Vec<std::path::PathBuf> = (1..=3)
-        .map(|k| {
-            let p = t.path(&format!("v{k}.toml"));
-            std::fs::write(&p, &text).unwrap();
-            p
-        })
-        .collect();
+    let files = vehicle_copies(&t, "v", 3);
     let out = t.path("out");
     let mut args: Vec<&str> = vec!["solve"];
     args.extend(files.iter().map(|p| p.to_str().unwrap()));
@@ -248,14 +254,7 @@ fn first_solve_of(batch: u32) -> String {
 #[test]
 fn a_solve_whose_batch_is_killed_writes_its_iterate_and_ends() {
     let t = Tmp::new("batch-gone");
-    let text = std::fs::read_to_string(scenario("two_uw_vehicles.toml")).unwrap();
-    let files: Vec<std::path::PathBuf> = (1..=2)
-        .map(|k| {
-            let p = t.path(&format!("w{k}.toml"));
-            std::fs::write(&p, &text).unwrap();
-            p
-        })
-        .collect();
+    let files = vehicle_copies(&t, "w", 2);
     let out = t.path("out");
     let mut child = std::process::Command::new(bin())
         .args(["solve", files[0].to_str().unwrap(), files[1].to_str().unwrap()])
@@ -290,12 +289,7 @@ fn a_solve_whose_batch_is_killed_writes_its_iterate_and_ends() {
 #[test]
 fn a_batch_solve_killed_from_outside_is_an_error_naming_the_signal() {
     let t = Tmp::new("batch-kill");
-    let long = t.path("long.toml");
-    std::fs::write(
-        &long,
-        std::fs::read_to_string(scenario("two_uw_vehicles.toml")).unwrap(),
-    )
-    .unwrap();
+    let long = vehicle_copies(&t, "long", 1).remove(0);
     let quick = scenario("quick_satellites.toml");
     let out = t.path("out");
     let child = std::process::Command::new(bin())
