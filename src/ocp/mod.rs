@@ -1358,22 +1358,9 @@ impl ElementNlp {
                 let (bad0, bad1) = crate::par::join(|| part(a, 0..*cut, s0), || part(b, *cut..len, s1));
                 bad0 || bad1
             }
-            None => part(&self.elements, 0..len, Sink::to(vp, len)),
-            Some(_) => {
-                // halves whose slots interleave: the constants over the whole array, then the
-                // nonlinear columns in halves
-                if fresh {
-                    match copy {
-                        Some(c) => v.copy_from_slice(c),
-                        None => {
-                            v.fill(0.0);
-                            self.jac_columns::<false>(x, v);
-                        }
-                    }
-                }
-                let bad_const = check && !ipopt::all_finite(v);
-                self.jac_columns::<true>(x, v) || bad_const
-            }
+            // one part (halves whose slots interleave, which the builder's numbering never
+            // gives, take this way too)
+            _ => part(&self.elements, 0..len, Sink::to(vp, len)),
         };
         if check && !bad {
             self.jac_const_finite = true;
