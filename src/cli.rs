@@ -333,19 +333,24 @@ extern "C" fn batch_gone(_: libc::c_int) {
     INTERRUPTED.store(true, Ordering::SeqCst);
 }
 
+/// Install [`batch_gone`] for SIGUSR1.
+fn on_batch_gone() {
+    // SAFETY: installs a handler that only stores to an atomic
+    unsafe {
+        let mut sa: libc::sigaction = std::mem::zeroed();
+        sa.sa_sigaction = batch_gone as extern "C" fn(libc::c_int) as libc::sighandler_t;
+        sa.sa_flags = libc::SA_RESTART;
+        libc::sigemptyset(&mut sa.sa_mask);
+        libc::sigaction(libc::SIGUSR1, &sa, std::ptr::null_mut());
+    }
+}
+
 /// Run a parsed command; Err is a bad input (exit 2).
 pub fn run(cli: Cli) -> Result<u8, InputError> {
     match cli.cmd {
         Cmd::Solve(a) => {
             STOPS_AT_ITERATION.store(true, Ordering::SeqCst);
-            // SAFETY: installs a handler that only stores to an atomic
-            unsafe {
-                let mut sa: libc::sigaction = std::mem::zeroed();
-                sa.sa_sigaction = batch_gone as extern "C" fn(libc::c_int) as libc::sighandler_t;
-                sa.sa_flags = libc::SA_RESTART;
-                libc::sigemptyset(&mut sa.sa_mask);
-                libc::sigaction(libc::SIGUSR1, &sa, std::ptr::null_mut());
-            }
+            on_batch_gone();
             if a.scenarios.len() == 1 && a.jobs <= 1 {
                 solve(a)
             } else {
